@@ -45,7 +45,11 @@ def top(names: set[str]) -> set[str]:
 def test_core_imports_no_outside_world(path):
     names = imports_of(path)
     assert not (top(names) & CORE_FORBIDDEN), f"{path.name} imports {top(names) & CORE_FORBIDDEN}"
-    inner = {n for n in names if n.startswith(("cram_teleop.control", "cram_teleop.adapters", "cram_teleop.app"))}
+    inner = {
+        n
+        for n in names
+        if n.startswith(("cram_teleop.control", "cram_teleop.adapters", "cram_teleop.app"))
+    }
     assert not inner, f"core module {path.name} imports outer layers: {inner}"
 
 

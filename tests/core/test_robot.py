@@ -133,7 +133,7 @@ def test_straight_pose_is_along_the_rail(robot):
 def test_jacobian_matches_eq6_and_finite_differences(robot, rng):
     for _ in range(20):
         q = robot.random_q(rng)
-        T, J = robot.kinematics(q)
+        J = robot.kinematics(q).J_base
         np.testing.assert_allclose(J, paper_jacobian(q), atol=1e-12, rtol=0)
         # finite differences of the position and of the orientation (via the log map)
         h = 1e-6
@@ -265,12 +265,16 @@ def test_custom_urdf_needs_an_ee_frame(second_urdf):
 
 
 def test_branching_and_continuous_urdfs_are_refused(tmp_path):
-    branching = SECOND_URDF.replace('<parent link="fore"/><child link="tool"/>', '<parent link="slide"/><child link="tool"/>')
+    branching = SECOND_URDF.replace(
+        '<parent link="fore"/><child link="tool"/>', '<parent link="slide"/><child link="tool"/>'
+    )
     path = tmp_path / "branch.urdf"
     path.write_text(branching)
     with pytest.raises(RobotModelError, match="serial"):
         load_robot(path, "tool")
-    continuous = SECOND_URDF.replace('name="wrist" type="revolute"', 'name="wrist" type="continuous"')
+    continuous = SECOND_URDF.replace(
+        'name="wrist" type="revolute"', 'name="wrist" type="continuous"'
+    )
     path.write_text(continuous)
     with pytest.raises(RobotModelError, match="1-DoF|supported"):
         load_robot(path, "tool")

@@ -4,7 +4,7 @@
 source of truth. :func:`read_dh_table` converts it to SI once; :func:`generate_urdf` writes
 the URDF that Pinocchio and the viser scene load. The URDF chain is::
 
-    frame_1 -joint_1-> link_1 -fixed C_1-> frame_2 -joint_2-> link_2 ... link_12 -fixed C_12-> frame_13
+    frame_1 -joint_1-> link_1 -C_1-> frame_2 -joint_2-> link_2 ... link_12 -C_12-> frame_13
 
 where joint j moves by Rz(q_j) (revolute) or Tz(q_j) (prismatic) about the z axis of the
 paper's frame {j}, and C_j = Rz(theta_offset_j) Tz(d_j) Tx(a_j) Rx(alpha_j) is the constant rest
@@ -105,7 +105,12 @@ class DHTable:
 
 # --- safe arithmetic on "pi" and "q" -------------------------------------------------------
 
-_BINOPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul, ast.Div: operator.truediv}
+_BINOPS = {
+    ast.Add: operator.add,
+    ast.Sub: operator.sub,
+    ast.Mult: operator.mul,
+    ast.Div: operator.truediv,
+}
 _UNOPS = {ast.UAdd: operator.pos, ast.USub: operator.neg}
 
 
@@ -285,7 +290,9 @@ def generate_urdf(table: DHTable) -> str:
         if link.joint == "prismatic":
             length = link.q_max - link.q_min + 0.1
             centre = (0.0, 0.0, 0.5 * (link.q_min + link.q_max))
-            base_visuals += _visual(f'<box size="0.06 0.06 {_f(length)}"/>', centre, material="rail")
+            base_visuals += _visual(
+                f'<box size="0.06 0.06 {_f(length)}"/>', centre, material="rail"
+            )
     out.append(link_xml(table.base_frame, base_visuals))
 
     for j, link in enumerate(table.links, start=1):
@@ -322,7 +329,9 @@ def generate_urdf(table: DHTable) -> str:
         frame = table.ee_frame if j == n else f"frame_{j + 1}"
         tip = ""
         if j == n:
-            tip = _visual('<cylinder radius="0.012" length="0.03"/>', (0, 0, -0.015), material="tip")
+            tip = _visual(
+                '<cylinder radius="0.012" length="0.03"/>', (0, 0, -0.015), material="tip"
+            )
             tip += _visual('<sphere radius="0.015"/>', material="tip")
         out.append(link_xml(frame, tip))
         cxyz, crpy = _constant_part(link)

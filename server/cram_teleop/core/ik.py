@@ -4,7 +4,10 @@ One step (eq. 21 of the CRAM paper, with eq. 8 for J+ and eq. 20 for lambda):
 
     dq = J+ dx + alpha (J+ J - I) H(q),     J+ = J^T (J J^T + lambda I)^-1
 
-computed with a single 6 x 6 solve as dq = J^T y - alpha H, y = (J J^T + lambda I)^-1 (dx + alpha J H).
+computed with a single 6 x 6 solve:
+
+    dq = J^T y - alpha H,     y = (J J^T + lambda I)^-1 (dx + alpha J H).
+
 dx is the full 6-D pose error (position difference and the rotation vector of the orientation
 error, both in the base frame), clamped per step. The result always stays in the box of
 :func:`cram_teleop.core.limits.step_bounds`: joints that would leave it are fixed at its edge and
@@ -13,13 +16,14 @@ the remaining joints re-solve for the rest of dx, so saturation does not stop co
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import NamedTuple
 
 import numpy as np
-from scipy.linalg import lapack
+from scipy.linalg import blas, lapack
 
 from cram_teleop.core import measures
 from cram_teleop.core.limits import JointLimits, step_bounds
@@ -97,8 +101,15 @@ class IKParams:
     max_angular_step: float = 0.3
 
     def __post_init__(self) -> None:
-        for name in ("lambda_max", "threshold", "constant_lambda", "alpha", "dead_zone",
-                     "max_linear_step", "max_angular_step"):
+        for name in (
+            "lambda_max",
+            "threshold",
+            "constant_lambda",
+            "alpha",
+            "dead_zone",
+            "max_linear_step",
+            "max_angular_step",
+        ):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise InvalidInput(f"IKParams.{name} must be a finite number, got {v!r}")
@@ -112,7 +123,9 @@ class IKParams:
         object.__setattr__(self, "null_space", NullSpace(self.null_space))
         m = {"translational": 3, "rotational": 3, "all": 6}.get(self.rows)
         if m is None:
-            raise InvalidInput(f"IKParams.rows must be translational, rotational or all, got {self.rows!r}")
+            raise InvalidInput(
+                f"IKParams.rows must be translational, rotational or all, got {self.rows!r}"
+            )
         try:
             W = measures.validate_weight(self.W, m)
         except ValueError as exc:
@@ -150,14 +163,17 @@ class StepResult(NamedTuple):
     J_base: np.ndarray
 
 
-def damping_lambda(J_base: np.ndarray, is_revolute: np.ndarray, params: IKParams) -> tuple[float, float]:
+def damping_lambda(
+    J_base: np.ndarray, is_revolute: np.ndarray, params: IKParams
+) -> tuple[float, float]:
     """(lambda, measure value) for the damping choice in `params` (eq. 9 / 20)."""
     kind = params.damping
     if kind is DampingMeasure.NONE:
         return 0.0, math.nan
     if kind is DampingMeasure.CONSTANT:
         return params.constant_lambda, math.nan
-    block = measures.jacobian_block(J_base, is_revolute, params.rows, params.cols)
+    rows, cols = _block_index(is_revolute.tobytes(), params.rows, params.cols)
+    block = J_base[rows, cols]
     if kind is DampingMeasure.HARMONIC:
         value = measures.harmonic_isotropy(block)
     elif kind is DampingMeasure.WHIM:
@@ -190,7 +206,7 @@ def null_space_objective(
         grad = measures.whim_gradient(block, params.W, dblock)
         return -np.asarray(grad, dtype=float)
     lim = robot.limits
-    s = (q - lim.q_centre) * (math.pi / (lim.q_max - lim.q_min))
+    s = (q - lim.q_centre) * lim.angle_scale
     if mode is NullSpace.PAPER:
         j = int(np.argmax(np.abs(s)))
         if abs(s[j]) <= params.dead_zone:
@@ -202,6 +218,19 @@ def null_space_objective(
     if not np.any(excess > 0):
         return None
     return np.sign(s) * np.maximum(excess, 0.0)
+
+
+@functools.lru_cache(maxsize=64)
+def _block_index(mask_bytes: bytes, rows: str, cols: str) -> tuple[slice, slice | np.ndarray]:
+    """(row slice, column slice or indices) of a measure's Jacobian block, cached.
+
+    A contiguous column set becomes a slice, so taking the block is a view, not a copy.
+    """
+    is_revolute = np.frombuffer(mask_bytes, dtype=bool)
+    idx = _block_columns(is_revolute, cols)
+    if idx.size and np.all(np.diff(idx) == 1):
+        return _block_rows(rows), slice(int(idx[0]), int(idx[-1]) + 1)
+    return _block_rows(rows), idx
 
 
 def _block_rows(rows: str) -> slice:
@@ -216,9 +245,7 @@ def _block_columns(is_revolute: np.ndarray, cols: str) -> np.ndarray:
     return np.arange(is_revolute.shape[0])
 
 
-def _clamp_task_error(dx: np.ndarray, params: IKParams) -> np.ndarray:
-    lin = math.sqrt(dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2])
-    ang = math.sqrt(dx[3] * dx[3] + dx[4] * dx[4] + dx[5] * dx[5])
+def _clamp_task_error(dx: np.ndarray, lin: float, ang: float, params: IKParams) -> np.ndarray:
     if lin <= params.max_linear_step and ang <= params.max_angular_step:
         return dx
     dx = dx.copy()
@@ -229,13 +256,19 @@ def _clamp_task_error(dx: np.ndarray, params: IKParams) -> np.ndarray:
     return dx
 
 
+_EYE = {m: np.asfortranarray(np.eye(m)) for m in (1, 2, 3, 4, 5, 6)}
+
+
 def _damped_solve(J: np.ndarray, rhs: np.ndarray, lam: float) -> np.ndarray:
-    """y = (J J^T + lam I)^-1 rhs; least squares when the system is singular."""
-    A = J @ J.T
-    if lam > 0.0:
-        A.flat[:: A.shape[0] + 1] += lam
+    """y = (J J^T + lam I)^-1 rhs (Cholesky); least squares when the system is singular."""
+    m = J.shape[0]
+    eye = _EYE.get(m)
+    if eye is None:
+        eye = np.eye(m)
+    A = blas.dsyrk(1.0, J, beta=lam, c=eye)  # upper triangle of J J^T + lam I
     _, y, info = lapack.dposv(A, rhs)
     if info != 0:  # singular or not positive definite (undamped at a singularity)
+        A = J @ J.T + lam * np.eye(m)
         y = np.linalg.lstsq(A, rhs, rcond=None)[0]
     return y
 
@@ -276,34 +309,42 @@ def ik_step(
     e = pose_error(T_base_target, T)
     err_p = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
     err_r = math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])
-    dx = _clamp_task_error(e, params)
+    dx = _clamp_task_error(e, err_p, err_r, params)
     lam, value = damping_lambda(J, robot.is_revolute, params)
     H = null_space_objective(robot, q, J, params)
     dq = _direction(J, dx, lam, params.alpha, H)
 
     lo, hi = step_bounds(q, limits, dt, dq_prev)
     saturated = 0
-    out = (dq < lo) | (dq > hi)
-    if out.any():
-        dq, saturated = _saturate(J, dx, lam, params.alpha, H, dq, lo, hi, out)
+    if (dq < lo).any() or (dq > hi).any():
+        dq, saturated = _saturate(J, dx, lam, params.alpha, H, dq, lo, hi)
     return StepResult(q + dq, dq, lam, value, err_p, err_r, saturated, T, J)
 
 
-def _saturate(J, dx, lam, alpha, H, dq, lo, hi, out):
-    """Fix joints that leave [lo, hi] at its edge and re-solve dx with the others."""
+MAX_SATURATION_ROUNDS = 4
+
+
+def _saturate(J, dx, lam, alpha, H, dq, lo, hi):
+    """Fix joints that leave [lo, hi] at its edge and re-solve dx with the others.
+
+    Each round fixes the joints that the previous solution pushed out of the box; a few rounds
+    settle it (after the last one, the rest is clipped).
+    """
     free = np.ones(dq.shape[0], dtype=bool)
     fixed = np.zeros_like(dq)
-    while out.any():
-        fixed = np.where(out, np.clip(dq, lo, hi), fixed)
+    out = (dq < lo) | (dq > hi)
+    for _ in range(MAX_SATURATION_ROUNDS):
+        fixed[out] = np.clip(dq[out], lo[out], hi[out])
         free &= ~out
         if not free.any():
             break
-        Jf = J[:, free]
         rest = dx - J[:, ~free] @ fixed[~free]
-        sub = _direction(Jf, rest, lam, alpha, None if H is None else H[free])
+        sub = _direction(J[:, free], rest, lam, alpha, None if H is None else H[free])
         dq = fixed.copy()
         dq[free] = sub
         out = free & ((dq < lo) | (dq > hi))
+        if not out.any():
+            break
     dq = np.where(free, np.clip(dq, lo, hi), fixed)
     return dq, int((~free).sum())
 
@@ -340,79 +381,108 @@ def solve(
     *,
     tol_position: float = 1e-4,
     tol_rotation: float = math.radians(0.1),
-    max_iterations: int = 200,
+    max_iterations: int = 100,
     max_restarts: int = 3,
-    stall_window: int = 20,
+    stall_window: int = 15,
+    polish_factor: float = 10.0,
     rng: np.random.Generator | None = None,
 ) -> SolveResult:
-    """Iterate :func:`ik_step` (within the position limits) until the target is reached.
+    """Iterate :func:`ik_step` (inside the position limits) until the target is reached.
 
-    When an iteration stalls (error not halved over `stall_window` steps) or runs out of
+    Self-motion (eq. 21) runs while the error is large; once both errors are within
+    `polish_factor` x tolerance it is switched off, because a non-zero H(q) leaves a
+    second-order error floor that would stop the last digits from converging.
+
+    When the iteration stalls (error not halved over `stall_window` steps) or runs out of
     iterations, it restarts from a random configuration within the limits, up to
-    `max_restarts` times, and reports the restarts.
+    `max_restarts` times, and says so in the result.
 
     Args:
         robot: the robot.
-        q0: start configuration (n,); validated.
+        q0: start configuration (n,); validated and clipped into the limits.
         T_base_target: target pose (4, 4) in the base frame; validated.
-        params: step parameters (defaults: the paper's Delta_H damping, eq. 23 null space).
+        params: step parameters (default: the paper's Delta_H damping and eq. 23 self-motion,
+            with per-iteration task clamps of 0.3 m and 1 rad).
         tol_position: success tolerance on the position error [m].
         tol_rotation: success tolerance on the orientation error [rad].
         max_iterations: steps allowed per seed.
         max_restarts: extra seeds allowed.
         stall_window: steps over which the error must halve.
-        rng: random generator for the restart seeds (seeded 0 when None: deterministic).
+        polish_factor: errors below this multiple of the tolerances switch self-motion off.
+        rng: random generator for restart seeds (seeded with 0 when None: deterministic).
     """
-    params = IKParams() if params is None else params
+    params = SOLVE_PARAMS if params is None else params
+    polish = params.with_changes(null_space=NullSpace.NONE)
     q = np.clip(robot.check_q(q0, "q0"), robot.limits.q_min, robot.limits.q_max)
     T_base_target = np.asarray(T_base_target, dtype=float)
     if T_base_target.shape != (4, 4) or not np.all(np.isfinite(T_base_target)):
         raise InvalidInput("T_base_target: expected a finite (4, 4) homogeneous transform")
     rng = np.random.default_rng(0) if rng is None else rng
+    record_h = params.damping is not DampingMeasure.HARMONIC
     total = 0
-    restarts = 0
-    best = None
-    while True:
-        lams, hs, errs = [], [], []
-        success = False
+    best: SolveResult | None = None
+    for restart in range(max_restarts + 1):
+        if restart:
+            q = robot.random_q(rng)
+        lams: list[float] = []
+        hs: list[float] = []
+        errs: list[float] = []
+        step_params = params
+        r = None
         for _ in range(max_iterations):
-            r = ik_step(robot, q, T_base_target, params)
+            r = ik_step(robot, q, T_base_target, step_params)
             total += 1
             lams.append(r.lam)
-            hs.append(r.measure)
-            err = r.error_position + 0.1 * r.error_rotation  # 0.1 m/rad: a 1 deg error ~ 1.7 mm
-            errs.append(err)
+            hs.append(_harmonic_of(robot, r.J_base, params) if record_h else r.measure)
             if r.error_position <= tol_position and r.error_rotation <= tol_rotation:
-                success = True
-                q_final = q
                 break
+            if (
+                r.error_position <= polish_factor * tol_position
+                and r.error_rotation <= polish_factor * tol_rotation
+            ):
+                step_params = polish
+            errs.append(r.error_position / tol_position + r.error_rotation / tol_rotation)
             q = r.q
             if len(errs) > stall_window and errs[-1] > 0.5 * errs[-1 - stall_window]:
+                r = None  # stalled
                 break
         else:
             r = None
-        if not success:
-            T = robot.fk(q)
-            e = pose_error(T_base_target, T)
-            ep, er = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
-            q_final = q
-        else:
-            ep, er = r.error_position, r.error_rotation
+        if r is not None:  # converged at q
+            return SolveResult(
+                True,
+                q,
+                total,
+                r.error_position,
+                r.error_rotation,
+                restart,
+                np.array(lams),
+                np.array(hs),
+            )
+        e = pose_error(T_base_target, robot.fk(q))
         result = SolveResult(
-            success and robot.limits.contains(q_final),
-            q_final,
+            False,
+            q,
             total,
-            ep,
-            er,
-            restarts,
+            float(np.linalg.norm(e[:3])),
+            float(np.linalg.norm(e[3:])),
+            restart,
             np.array(lams),
             np.array(hs),
         )
-        if result.success:
-            return result
-        if best is None or ep + 0.1 * er < best.error_position + 0.1 * best.error_rotation:
+        score = result.error_position / tol_position + result.error_rotation / tol_rotation
+        if (
+            best is None
+            or score < best.error_position / tol_position + best.error_rotation / tol_rotation
+        ):
             best = result
-        if restarts >= max_restarts:
-            return best._replace(iterations=total, restarts=restarts)
-        restarts += 1
-        q = robot.random_q(rng)
+    return best._replace(iterations=total, restarts=max_restarts)
+
+
+def _harmonic_of(robot: Robot, J_base: np.ndarray, params: IKParams) -> float:
+    block = measures.jacobian_block(J_base, robot.is_revolute, params.rows, params.cols)
+    return float(measures.harmonic_isotropy(block))
+
+
+SOLVE_PARAMS = IKParams(max_linear_step=0.3, max_angular_step=1.0, alpha=0.02)
+"""Default parameters of :func:`solve`: the paper's scheme with larger per-iteration clamps."""

@@ -115,7 +115,9 @@ class JointJog:
     duration: float = 0.1
 
 
-def parse_joint_jog(velocities: dict[int, float] | list[float], n: int, duration: float = 0.1) -> JointJog:
+def parse_joint_jog(
+    velocities: dict[int, float] | list[float], n: int, duration: float = 0.1
+) -> JointJog:
     """Validate a joint jog given as a full vector or as {joint index (0-based): velocity}."""
     if isinstance(velocities, dict):
         v = np.zeros(n)
@@ -131,3 +133,36 @@ def parse_joint_jog(velocities: dict[int, float] | list[float], n: int, duration
     else:
         vel = _vector(velocities, n, "velocity", 100.0)
     return JointJog(vel, _duration(duration))
+
+
+# --- from JSON-like dicts (the bus between the web process and the controller) -------------
+
+
+def _fields(d, required: set[str], optional: set[str], what: str) -> dict:
+    if not isinstance(d, dict):
+        raise InvalidInput(f"{what}: expected a JSON object")
+    unknown = set(d) - required - optional
+    if unknown:
+        raise InvalidInput(f"{what}: unknown field(s) {', '.join(sorted(map(str, unknown)))}")
+    missing = required - set(d)
+    if missing:
+        raise InvalidInput(f"{what}: missing field(s) {', '.join(sorted(missing))}")
+    return d
+
+
+def pose_from_json(d) -> PoseTarget:
+    """`{"position": [x, y, z], "wxyz": [w, x, y, z]}` (metres, base frame) -> PoseTarget."""
+    d = _fields(d, {"position", "wxyz"}, set(), "pose")
+    return parse_pose(d["position"], d["wxyz"])
+
+
+def twist_from_json(d) -> TwistJog:
+    """`{"linear": [..], "angular": [..], "frame": "base"|"tool", "duration": s}` -> TwistJog."""
+    d = _fields(d, {"linear", "angular"}, {"frame", "duration"}, "twist")
+    return parse_twist(d["linear"], d["angular"], d.get("frame", "base"), d.get("duration", 0.1))
+
+
+def joint_jog_from_json(d, n: int) -> JointJog:
+    """`{"velocity": [..n] | {"<index>": v}, "duration": s}` -> JointJog."""
+    d = _fields(d, {"velocity"}, {"duration"}, "joint jog")
+    return parse_joint_jog(d["velocity"], n, d.get("duration", 0.1))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,10 +34,15 @@ class JointLimits:
         if not (np.all(arrays["v_max"] > 0) and np.all(arrays["a_max"] > 0)):
             raise RobotModelError("velocity and acceleration limits must be positive")
 
-    @property
+    @functools.cached_property
     def q_centre(self) -> np.ndarray:
         """Centre of each joint's range."""
         return 0.5 * (self.q_min + self.q_max)
+
+    @functools.cached_property
+    def angle_scale(self) -> np.ndarray:
+        """pi / range: maps a joint's range onto [-pi/2, pi/2] about its centre (eq. 24)."""
+        return np.pi / (self.q_max - self.q_min)
 
     def shrunk(self, margin: np.ndarray | float) -> JointLimits:
         """Position limits moved inwards by `margin` [m or rad] on each side."""

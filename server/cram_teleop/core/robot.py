@@ -74,7 +74,9 @@ class Robot:
                 model.lowerPositionLimit, model.upperPositionLimit, v, DEFAULT_ACCEL_PER_VEL * v
             )
         if limits.q_min.shape != (self.n,):
-            raise RobotModelError(f"limits are for {limits.q_min.shape[0]} joints, robot has {self.n}")
+            raise RobotModelError(
+                f"limits are for {limits.q_min.shape[0]} joints, robot has {self.n}"
+            )
         self.limits = limits
 
     def copy(self) -> Robot:
@@ -175,7 +177,10 @@ def _check_serial(model: pin.Model) -> None:
             )
         if model.parents[i] != i - 1:
             raise RobotModelError(f"joint {model.names[i]!r} branches: the chain must be serial")
-    if not (np.all(np.isfinite(model.lowerPositionLimit)) and np.all(np.isfinite(model.upperPositionLimit))):
+    if not (
+        np.all(np.isfinite(model.lowerPositionLimit))
+        and np.all(np.isfinite(model.upperPositionLimit))
+    ):
         raise RobotModelError("every joint needs finite position limits in the URDF")
 
 

@@ -16,7 +16,9 @@ QUAT_UNIT_TOLERANCE = 1e-3
 """A quaternion within this distance of unit norm is normalised; beyond it, it is refused."""
 
 
-def normalize_wxyz(wxyz, *, tolerance: float = QUAT_UNIT_TOLERANCE, name: str = "wxyz") -> np.ndarray:
+def normalize_wxyz(
+    wxyz, *, tolerance: float = QUAT_UNIT_TOLERANCE, name: str = "wxyz"
+) -> np.ndarray:
     """Validate a (w, x, y, z) quaternion and return it normalised, as float64 (4,).
 
     Raises:
