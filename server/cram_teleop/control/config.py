@@ -14,6 +14,9 @@ from cram_teleop.errors import InvalidInput
 
 RATE_MIN_HZ = 50.0
 RATE_MAX_HZ = 1000.0
+PLANNING_SPEED_FRACTION = 0.9
+DEFAULT_NULL_SPACE_RATE = 0.5
+"""Controller null-space gain [1/s]: a joint at 60 deg drifts back at ~0.5 rad/s x 1.05."""
 
 
 @dataclass(frozen=True)
@@ -22,7 +25,8 @@ class ControllerConfig:
 
     Attributes:
         rate_hz: loop rate [Hz], 50..1000.
-        ik: IK step parameters (lambda_max, H_0, damping measure, alpha, dead zone, W).
+        ik: IK step parameters (lambda_max, H_0, damping measure, dead zone, W); here
+            `ik.alpha` is a rate [1/s], applied as alpha x dt per tick.
         v_max: per-joint velocity limits (n,) [m/s, rad/s], at most the drive's.
         a_max: per-joint acceleration limits (n,) [m/s^2, rad/s^2], at most the drive's.
         margin_revolute: position-limit margin of revolute joints [rad].
@@ -56,7 +60,7 @@ class ControllerConfig:
         lim = robot.limits
         base = cls(
             rate_hz=rate_hz,
-            ik=IKParams(),
+            ik=IKParams(alpha=DEFAULT_NULL_SPACE_RATE),
             v_max=tuple(lim.v_max.tolist()),
             a_max=tuple(lim.a_max.tolist()),
             _drive_v_max=tuple(lim.v_max.tolist()),
@@ -175,10 +179,19 @@ class ControllerConfig:
         )
 
     def tick_params(self) -> IKParams:
-        """IK parameters for one tick: task step clamped to the EE speed limits x dt."""
+        """IK parameters for one tick.
+
+        The task step is clamped to 90 % of the EE speed limits x dt (the hard check on the
+        true displacement then rarely has to intervene), and the null-space gain, which
+        the controller takes as a rate `ik.alpha` [1/s], becomes alpha x dt per tick: the
+        paper's per-iteration alpha of eq. (21) would make self-motion 500 times faster at
+        500 Hz than in a 1-iteration-per-second reading, and its second-order drift would
+        outrun the speed-limited task correction.
+        """
         return self.ik.with_changes(
-            max_linear_step=self.ee_speed_max * self.dt,
-            max_angular_step=self.ee_angular_speed_max * self.dt,
+            max_linear_step=PLANNING_SPEED_FRACTION * self.ee_speed_max * self.dt,
+            max_angular_step=PLANNING_SPEED_FRACTION * self.ee_angular_speed_max * self.dt,
+            alpha=self.ik.alpha * self.dt,
         )
 
     def to_json(self) -> dict:

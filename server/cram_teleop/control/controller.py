@@ -35,6 +35,7 @@ from cram_teleop.core.robot import Robot
 from cram_teleop.core.transforms import matrix_to_wxyz, pose_error
 
 INVALID_INPUT_HOLD_S = 0.25  # how long INVALID_INPUT stays the status after a rejection
+AT_LIMIT_EPS = 1e-6  # [m or rad] closer than this to a limit counts as at it
 
 
 class StatusCode(str, Enum):
@@ -279,6 +280,8 @@ class Controller:
                 s.stop_latched = True
                 self._clear_motion()
             elif ev.kind is EventKind.ENABLE:
+                if not (s.stop_latched or s.drive_lost_latched):
+                    continue  # already enabled: nothing to do (and no re-sync mid-motion)
                 if self.drive_fresh(now):
                     s.stop_latched = False
                     s.drive_lost_latched = False
@@ -373,7 +376,7 @@ class Controller:
             s.mode = Mode.JOINT_JOG
             T, J = self.robot.kinematics(s.q)
             lo, hi = step_bounds(s.q, self._limits, dt, s.dq_prev)
-            dq = np.clip(s.joint_jog[0].velocity * dt, lo, hi)
+            dq = np.clip(s.joint_jog[0].velocity * dt, lo, hi)  # within a_max of dq_prev
         else:
             T_cur = None
             if s.twist is not None:
@@ -401,16 +404,16 @@ class Controller:
                     limits=self._limits,
                 )
                 T, J, dq, lam = r.T_base_ee, r.J_base, r.dq, r.lam
-                lo, hi = step_bounds(s.q, self._limits, dt, s.dq_prev)
             if s.target is not None and s.mode is Mode.TARGET:
                 e = pose_error(s.target.T_base_target, T)
                 err_p, err_r = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
-        dq = self._limit_ee_speed(J, dq, lo, hi, dt)
+        dq = self._limit_ee_speed(T, J, dq, dt)
         q_next = np.clip(s.q + dq, self._limits.q_min, self._limits.q_max)
         dq = q_next - s.q
-        at_limit = bool(
-            np.any((q_next <= self._limits.q_min + 1e-9) & (dq <= 0) & (s.dq_prev < 0))
-            or np.any((q_next >= self._limits.q_max - 1e-9) & (dq >= 0) & (s.dq_prev > 0))
+        # a joint sits at its (margin-shrunk) limit while something drives the arm
+        at_limit = s.mode is not Mode.HOLD and bool(
+            np.any(q_next <= self._limits.q_min + AT_LIMIT_EPS)
+            or np.any(q_next >= self._limits.q_max - AT_LIMIT_EPS)
         )
         s.q = q_next
         s.dq_prev = dq
@@ -439,20 +442,49 @@ class Controller:
             T_goal[:3, :3] = R @ T[:3, :3]
         return T_goal
 
-    def _limit_ee_speed(self, J, dq, lo, hi, dt) -> np.ndarray:
+    def _limit_ee_speed(self, T, J, dq, dt) -> np.ndarray:
+        """Bound the end-effector speed while keeping the joint limits of `step_bounds`.
+
+        1. Scale dq on the linearisation J dq, then on the true displacement FK(q + dq) -
+           FK(q), inside the full box (position, velocity, acceleration).
+        2. If the acceleration box forbids that (it can force a joint to keep moving), brake
+           every joint in proportion, as hard as the tightest joint's a_max allows: to first
+           order this scales the previous, compliant, end-effector motion down.
+        3. Last resort: the position and velocity box only (the speed limit outranks a_max).
+        """
+        s = self._s
         cfg = self._config
+        v_lim, w_lim = cfg.ee_speed_max * dt, cfg.ee_angular_speed_max * dt
         v = J[:3] @ dq
         w = J[3:] @ dq
-        scale = 1.0
-        nv = math.sqrt(float(v @ v)) / dt
-        nw = math.sqrt(float(w @ w)) / dt
-        if nv > cfg.ee_speed_max:
-            scale = min(scale, cfg.ee_speed_max / nv)
-        if nw > cfg.ee_angular_speed_max:
-            scale = min(scale, cfg.ee_angular_speed_max / nw)
-        if scale < 1.0:
-            dq = np.clip(dq * scale, lo, hi)
-        return dq
+        nv, nw = math.sqrt(float(v @ v)), math.sqrt(float(w @ w))
+        scale = min(1.0, v_lim / nv if nv > 0 else 1.0, w_lim / nw if nw > 0 else 1.0)
+
+        def displacement(c):
+            return float(np.linalg.norm(self.robot.fk(s.q + c)[:3, 3] - T[:3, 3]))
+
+        lo, hi = step_bounds(s.q, self._limits, dt, s.dq_prev)
+        cand = np.clip(dq * scale, lo, hi) if scale < 1.0 else dq
+        for _ in range(3):
+            moved = displacement(cand)
+            if moved <= v_lim:
+                return cand
+            cand = np.clip(cand * (0.999 * v_lim / moved), lo, hi)
+        adt2 = self._limits.a_max * dt * dt
+        mag = np.abs(s.dq_prev)
+        if np.any(mag > 0):
+            brake = max(0.0, 1.0 - float(np.min(adt2[mag > 0] / mag[mag > 0])))
+            cand = np.clip(brake * s.dq_prev, *step_bounds(s.q, self._limits, dt))
+            if displacement(cand) <= v_lim:
+                return cand
+        lo, hi = step_bounds(s.q, self._limits, dt)
+        cand = np.clip(dq * scale, lo, hi)
+        for _ in range(3):
+            moved = displacement(cand)
+            if moved <= v_lim:
+                break
+            cand = np.clip(cand * (0.999 * v_lim / moved), lo, hi)
+        return cand
 
     # --- status -------------------------------------------------------------------------
 
