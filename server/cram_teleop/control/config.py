@@ -48,7 +48,7 @@ class ControllerConfig:
     ee_speed_max: float = 0.25
     ee_angular_speed_max: float = 1.0
     jog_timeout_s: float = 0.1
-    drive_timeout_s: float = 0.05
+    drive_timeout_s: float = 0.08
     converged_position_m: float = 5e-4
     converged_rotation_rad: float = math.radians(0.5)
     _drive_v_max: tuple[float, ...] = field(default=(), repr=False, compare=False)

@@ -28,7 +28,7 @@ import numpy as np
 
 from cram_teleop.control.config import ControllerConfig
 from cram_teleop.core import measures
-from cram_teleop.core.ik import ik_step
+from cram_teleop.core.ik import DampingMeasure, ik_step
 from cram_teleop.core.inputs import JointJog, PoseTarget, TwistJog
 from cram_teleop.core.limits import step_bounds
 from cram_teleop.core.robot import Robot
@@ -133,7 +133,7 @@ class Status:
     ee_position: np.ndarray
     ee_wxyz: np.ndarray
     target: PoseTarget | None
-    measures: measures.Measures
+    measures: measures.Measures | None  # None on ticks without detail
     lam: float
     error_position: float
     error_rotation: float
@@ -156,7 +156,7 @@ class Status:
             "q_measured": None if self.q_measured is None else self.q_measured.tolist(),
             "ee": {"position": self.ee_position.tolist(), "wxyz": self.ee_wxyz.tolist()},
             "target": None if self.target is None else self.target.to_json(),
-            "measures": {k: float(v) for k, v in m._asdict().items()},
+            "measures": None if m is None else {k: float(v) for k, v in m._asdict().items()},
             "lambda": self.lam,
             "error_position": self.error_position,
             "error_rotation": self.error_rotation,
@@ -213,6 +213,7 @@ class Controller:
         enable_on_connect: bool = True,
     ) -> None:
         self.robot = robot.copy()
+        self._detail = True
         self.enable_on_connect = enable_on_connect
         q0 = self.robot.check_q(q_initial, "q_initial")
         self._apply_config(config)
@@ -233,9 +234,14 @@ class Controller:
 
     # --- the tick -----------------------------------------------------------------------
 
-    def tick(self, now: float, inputs: TickInputs) -> tuple[Command, Status]:
-        """Advance one period. `now` is the loop's monotonic clock [s]."""
+    def tick(self, now: float, inputs: TickInputs, detail: bool = True) -> tuple[Command, Status]:
+        """Advance one period. `now` is the loop's monotonic clock [s].
+
+        With `detail=False` the status carries no `measures` (the eigen-decomposition is the
+        costliest part of a tick): the loop asks for them only on ticks it publishes.
+        """
         s = self._s
+        self._detail = detail
         s.tick += 1
         self._handle_drive(now, inputs)
         self._handle_events(now, inputs.events)
@@ -372,10 +378,11 @@ class Controller:
                 s.target = None
         lam = 0.0
         err_p = err_r = math.nan
+        harmonic = None
+        lo, hi = step_bounds(s.q, self._limits, dt, s.dq_prev)
         if s.joint_jog is not None:
             s.mode = Mode.JOINT_JOG
             T, J = self.robot.kinematics(s.q)
-            lo, hi = step_bounds(s.q, self._limits, dt, s.dq_prev)
             dq = np.clip(s.joint_jog[0].velocity * dt, lo, hi)  # within a_max of dq_prev
         else:
             T_cur = None
@@ -391,7 +398,6 @@ class Controller:
                 T_goal = None
             if T_goal is None:
                 T, J = self.robot.kinematics(s.q)
-                lo, hi = step_bounds(s.q, self._limits, dt, s.dq_prev)
                 dq = np.clip(np.zeros_like(s.q), lo, hi)  # decelerate within a_max
             else:
                 r = ik_step(
@@ -402,12 +408,15 @@ class Controller:
                     dt=dt,
                     dq_prev=s.dq_prev,
                     limits=self._limits,
+                    bounds=(lo, hi),
                 )
                 T, J, dq, lam = r.T_base_ee, r.J_base, r.dq, r.lam
+                if self._config.ik.damping is DampingMeasure.HARMONIC:
+                    harmonic = r.measure
             if s.target is not None and s.mode is Mode.TARGET:
                 e = pose_error(s.target.T_base_target, T)
                 err_p, err_r = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
-        dq = self._limit_ee_speed(T, J, dq, dt)
+        dq = self._limit_ee_speed(T, J, dq, dt, lo, hi)
         q_next = np.clip(s.q + dq, self._limits.q_min, self._limits.q_max)
         dq = q_next - s.q
         # a joint sits at its (margin-shrunk) limit while something drives the arm
@@ -418,7 +427,9 @@ class Controller:
         s.q = q_next
         s.dq_prev = dq
         cmd = Command(q_next.copy(), dq / dt, enabled=True, stop_latched=False)
-        return cmd, self._status(now, None, T, J, lam, err_p, err_r, saturated=at_limit)
+        return cmd, self._status(
+            now, None, T, J, lam, err_p, err_r, saturated=at_limit, harmonic=harmonic
+        )
 
     def _integrate_twist(self, T: np.ndarray, jog: TwistJog, dt: float) -> np.ndarray:
         cfg = self._config
@@ -442,7 +453,7 @@ class Controller:
             T_goal[:3, :3] = R @ T[:3, :3]
         return T_goal
 
-    def _limit_ee_speed(self, T, J, dq, dt) -> np.ndarray:
+    def _limit_ee_speed(self, T, J, dq, dt, lo, hi) -> np.ndarray:
         """Bound the end-effector speed while keeping the joint limits of `step_bounds`.
 
         1. Scale dq on the linearisation J dq, then on the true displacement FK(q + dq) -
@@ -463,7 +474,6 @@ class Controller:
         def displacement(c):
             return float(np.linalg.norm(self.robot.fk(s.q + c)[:3, 3] - T[:3, 3]))
 
-        lo, hi = step_bounds(s.q, self._limits, dt, s.dq_prev)
         cand = np.clip(dq * scale, lo, hi) if scale < 1.0 else dq
         for _ in range(3):
             moved = displacement(cand)
@@ -488,14 +498,19 @@ class Controller:
 
     # --- status -------------------------------------------------------------------------
 
-    def _status(self, now, code, T, J, lam, err_p, err_r, *, saturated: bool) -> Status:
+    def _status(
+        self, now, code, T, J, lam, err_p, err_r, *, saturated: bool, harmonic: float | None = None
+    ) -> Status:
         s = self._s
-        block = measures.jacobian_block(
-            J, self.robot.is_revolute, self._config.ik.rows, self._config.ik.cols
-        )
-        m = measures.all_measures(block, self._W)
+        cfg = self._config
+        block = measures.jacobian_block(J, self.robot.is_revolute, cfg.ik.rows, cfg.ik.cols)
+        m = measures.all_measures(block, self._W) if self._detail else None
         if code is None:
-            code = self._classify(now, m, err_p, err_r, saturated)
+            if harmonic is None:
+                harmonic = (
+                    m.harmonic_isotropy if m is not None else measures.harmonic_isotropy(block)
+                )
+            code = self._classify(now, harmonic, err_p, err_r, saturated)
         return Status(
             tick=s.tick,
             time=now,
@@ -519,7 +534,7 @@ class Controller:
             config_version=s.config_version,
         )
 
-    def _classify(self, now, m, err_p, err_r, saturated) -> StatusCode:
+    def _classify(self, now, harmonic, err_p, err_r, saturated) -> StatusCode:
         s = self._s
         cfg = self._config
         if now - s.rejected_at <= INVALID_INPUT_HOLD_S:
@@ -528,7 +543,7 @@ class Controller:
             return StatusCode.HALTED_STALE_INPUT
         if saturated:
             return StatusCode.JOINT_LIMIT
-        if m.harmonic_isotropy < cfg.ik.threshold and s.mode is not Mode.HOLD:
+        if harmonic < cfg.ik.threshold and s.mode is not Mode.HOLD:
             return StatusCode.NEAR_SINGULAR
         if s.mode is Mode.TARGET:
             if err_p <= cfg.converged_position_m and err_r <= cfg.converged_rotation_rad:
@@ -539,6 +554,11 @@ class Controller:
         return StatusCode.IDLE
 
     # --- read-only views for the loop ---------------------------------------------------
+
+    @property
+    def ticks(self) -> int:
+        """Ticks run so far."""
+        return self._s.tick
 
     @property
     def q(self) -> np.ndarray:

@@ -168,6 +168,19 @@ class ControlLoop:
         """Latch the software stop (takes effect on the next tick)."""
         self.submit_event(Event(EventKind.STOP, source=source))
 
+    def add_status_sink(self, sink: StatusSink) -> None:
+        """Add a status sink (before `start`)."""
+        if self._thread is not None:
+            raise RuntimeError("add status sinks before starting the loop")
+        self._status_sinks.append(sink)
+
+    def add_tick_hook(self, hook: Callable[[Command, Status, TickInputs], None]) -> None:
+        """Call `hook(command, status, inputs)` after every tick, in the loop thread (before
+        `start`). It must not block: a recorder queues, it does not write."""
+        if self._thread is not None:
+            raise RuntimeError("add tick hooks before starting the loop")
+        self._tick_hooks.append(hook)
+
     # --- outputs (any thread) -----------------------------------------------------------
 
     @property
@@ -228,7 +241,9 @@ class ControlLoop:
             events=self._drain_events(),
         )
         now = self._clock()
-        cmd, status = self.controller.tick(now, inputs)
+        tick = self.controller.ticks + 1
+        detail = bool(self._tick_hooks) or tick % self._status_every == 0
+        cmd, status = self.controller.tick(now, inputs, detail=detail)
         try:
             self._sink.publish_command(cmd.position, cmd.velocity, command_flags(cmd))
         except Exception:  # the bus must never stop the loop
@@ -236,7 +251,7 @@ class ControlLoop:
         prev = self._last_status
         with self._status_lock:
             self._last_status = status
-        if status.tick % self._status_every == 0 or prev is None or prev.code is not status.code:
+        if detail or prev is None or prev.code is not status.code:
             for sink in self._status_sinks:
                 try:
                     sink.publish_status(status)

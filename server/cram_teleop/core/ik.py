@@ -289,6 +289,7 @@ def ik_step(
     dt: float | None = None,
     dq_prev: np.ndarray | None = None,
     limits: JointLimits | None = None,
+    bounds: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> StepResult:
     """One damped-least-squares IK step toward a target pose (eq. 21).
 
@@ -300,6 +301,8 @@ def ik_step(
         dt: tick period [s]: adds the velocity, acceleration and braking constraints.
         dq_prev: the previous increment (n,), for the acceleration constraint.
         limits: limits to respect (default `robot.limits`; pass shrunk ones for a margin).
+        bounds: the step box (lo, hi) if the caller already has it from `step_bounds` with
+            the same q, limits, dt and dq_prev (saves recomputing it).
 
     Returns:
         The next configuration and what the step saw.
@@ -314,7 +317,7 @@ def ik_step(
     H = null_space_objective(robot, q, J, params)
     dq = _direction(J, dx, lam, params.alpha, H)
 
-    lo, hi = step_bounds(q, limits, dt, dq_prev)
+    lo, hi = step_bounds(q, limits, dt, dq_prev) if bounds is None else bounds
     saturated = 0
     if (dq < lo).any() or (dq > hi).any():
         dq, saturated = _saturate(J, dx, lam, params.alpha, H, dq, lo, hi)

@@ -7,6 +7,7 @@ wrong. Arrays are copied and made read-only.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -48,10 +49,12 @@ class PoseTarget:
     position: np.ndarray
     wxyz: np.ndarray
 
-    @property
+    @functools.cached_property
     def T_base_target(self) -> np.ndarray:
-        """The target as a (4, 4) transform."""
-        return pose_matrix(self.position, self.wxyz)
+        """The target as a (4, 4) transform (computed once, read-only)."""
+        T = pose_matrix(self.position, self.wxyz)
+        T.setflags(write=False)
+        return T
 
     def to_json(self) -> dict:
         return {"position": self.position.tolist(), "wxyz": self.wxyz.tolist()}

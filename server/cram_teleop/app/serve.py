@@ -1,0 +1,179 @@
+"""`cram-teleop serve`: the web process, plus the supervised controller (and drive) processes.
+
+Start in order, stop in reverse:
+
+1. the controller process (own process: its 500 Hz loop must not share the GIL with the web
+   side), supervised and restarted if it crashes;
+2. optionally the simulated drive (`--with-drive-sim`, what `make run` uses);
+3. this process's Zenoh session and the controller client;
+4. the viser scene (unless `--headless`);
+5. the FastAPI app under uvicorn, in the main thread, until SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import secrets
+import threading
+import time
+from pathlib import Path
+
+from cram_teleop.app.settings import ServeSettings, add_serve_arguments, settings_from_args
+from cram_teleop.app.supervisor import Supervised, child_env, cram_command
+from cram_teleop.errors import CramError
+
+log = logging.getLogger("cram_teleop.serve")
+
+WEB_ASSETS = Path(__file__).resolve().parents[3] / "web_assets"
+
+_CONTROLLER_FIELDS = (
+    "robot_id",
+    "zenoh_mode",
+    "zenoh_listen",
+    "zenoh_connect",
+    "zenoh_config",
+    "rate_hz",
+    "status_rate_hz",
+    "realtime",
+    "enable_on_connect",
+    "urdf",
+    "ee_frame",
+    "initial_q",
+    "log_level",
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_serve_arguments(parser)
+
+
+def web_assets_dir() -> Path:
+    """`web_assets/` of the checkout, or the copy installed in the package."""
+    for candidate in (WEB_ASSETS, Path(__file__).resolve().parents[1] / "web_assets"):
+        if candidate.is_dir():
+            return candidate
+    raise CramError("web_assets/ not found")
+
+
+def _connectable(endpoint: str) -> str:
+    """A listen endpoint as another local process would connect to it."""
+    return endpoint.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")
+
+
+def web_endpoints(settings: ServeSettings) -> tuple[list[str], list[str]]:
+    """(listen, connect) of the web process's own session.
+
+    Peer mode: connect to what the controller listens on. Client mode: the router.
+    """
+    if settings.zenoh_mode == "peer":
+        return [], [_connectable(e) for e in (settings.zenoh_listen or [])] or list(
+            settings.zenoh_connect or []
+        )
+    return [], list(settings.zenoh_connect or [])
+
+
+def start_children(settings: ServeSettings) -> list[Supervised]:
+    """Start the controller (and drive simulator) processes."""
+    values = {k: getattr(settings, k) for k in _CONTROLLER_FIELDS}
+    children = [Supervised("controller", cram_command("controller"), child_env(values))]
+    if settings.with_drive_sim:
+        listen, connect = web_endpoints(settings)
+        drive_values = {
+            "robot_id": settings.robot_id,
+            "zenoh_mode": settings.zenoh_mode,
+            "zenoh_listen": [],
+            "zenoh_connect": connect,
+            "zenoh_config": settings.zenoh_config,
+            "initial_q": settings.initial_q,
+            "log_level": settings.log_level,
+        }
+        env = child_env(drive_values)
+        for name in _CONTROLLER_FIELDS:  # the drive has its own settings; do not leak ours
+            if name not in drive_values:
+                env.pop(f"CRAM_{name.upper()}", None)
+        children.append(Supervised("drive-sim", cram_command("drive-sim"), env))
+    for child in children:
+        child.start()
+    return children
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        settings = settings_from_args(ServeSettings, args)
+    except CramError as exc:
+        print(f"cram-teleop serve: {exc}")
+        return 2
+    logging.basicConfig(
+        level=settings.log_level, format="%(asctime)s serve %(levelname)s %(name)s: %(message)s"
+    )
+    token = settings.token or secrets.token_urlsafe(24)
+    return serve(settings, token)
+
+
+def serve(settings: ServeSettings, token: str, ready: threading.Event | None = None) -> int:
+    """Run everything until interrupted. `ready` is set once the API accepts requests."""
+    import uvicorn
+
+    from cram_teleop.adapters.api import create_app
+    from cram_teleop.adapters.bus import open_session
+    from cram_teleop.adapters.ctrl_bus import ControllerClient
+    from cram_teleop.control.lease import ControlLease
+    from cram_teleop.core.robot import load_robot
+
+    robot = load_robot(settings.urdf, settings.ee_frame) if settings.urdf else load_robot()
+    children = start_children(settings)
+    scene = None
+    session = None
+    client = None
+    try:
+        listen, connect = web_endpoints(settings)
+        session = open_session(settings.zenoh_mode, listen, connect, settings.zenoh_config)
+        client = ControllerClient(session, settings.robot_id)
+        lease = ControlLease(settings.lease_timeout_s)
+        viser_url = None
+        if not settings.headless:
+            from cram_teleop.adapters.scene import SceneServer
+
+            scene = SceneServer(client, lease, robot, host=settings.host, port=settings.viser_port)
+            scene.start()
+            viser_url = f"http://{settings.host}:{settings.viser_port}"
+        app = create_app(
+            client=client,
+            lease=lease,
+            token=token,
+            robot=robot,
+            allowed_origins=settings.allowed_origins,
+            viser_url=viser_url,
+            web_assets=web_assets_dir(),
+            host=settings.host,
+            api_port=settings.api_port,
+        )
+        config = uvicorn.Config(
+            app, host=settings.host, port=settings.api_port, log_level="warning"
+        )
+        server = uvicorn.Server(config)
+        console = f"http://{settings.host}:{settings.api_port}/?token={token}"
+        print(f"CRAM Teleop console: {console}", flush=True)
+        if viser_url:
+            print(f"3D scene (viser):    {viser_url}", flush=True)
+        print(f"API docs:            http://{settings.host}:{settings.api_port}/docs", flush=True)
+        if ready is not None:
+            threading.Thread(target=_signal_ready, args=(server, ready), daemon=True).start()
+        server.run()
+        return 0
+    finally:
+        if scene is not None:
+            scene.stop()
+        if client is not None:
+            client.close()
+        if session is not None:
+            session.close()
+        for child in reversed(children):
+            child.stop()
+
+
+def _signal_ready(server, ready: threading.Event) -> None:
+    while not server.started:
+        time.sleep(0.05)
+    ready.set()

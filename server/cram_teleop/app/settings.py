@@ -1,0 +1,446 @@
+"""Settings of the cram-teleop processes: pydantic-settings models, loaded in one way.
+
+Every value comes from, highest precedence first:
+
+1. a command-line flag the user actually passed (`--robot-id cram2`);
+2. an environment variable, `CRAM_` + the field name in capitals (`CRAM_ROBOT_ID=cram2`,
+   `CRAM_ZENOH_MODE=client`; lists as `a,b` or JSON `["a", "b"]`);
+3. the TOML file given with `--config FILE` (flat keys named like the fields:
+   `robot_id = "cram2"`);
+4. the field's default.
+
+Models forbid unknown fields: a misspelt key in the TOML file is an error naming it (unknown
+`CRAM_*` variables are ignored, since other processes have their own). To add the settings of
+a new process, subclass `ZenohSettings`, set `role`, add fields with units in their names and
+`Field(description=...)`, give them flags in an `add_arguments(parser)` next to the process
+(`default=argparse.SUPPRESS`), and build them with `settings_from_args(Cls, args)`::
+
+    class ServeSettings(ZenohSettings):
+        role: ClassVar[Role] = "server"
+        http_port: int = Field(8080, ge=1, le=65535, description="HTTP port")
+
+Nothing is read at import time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import tomllib
+from contextvars import ContextVar
+from pathlib import Path
+from typing import Annotated, Any, ClassVar, Literal, NamedTuple, TypeVar
+
+from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic_settings import (
+    BaseSettings,
+    InitSettingsSource,
+    NoDecode,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+)
+
+from cram_teleop.errors import InvalidInput
+
+__all__ = [
+    "CRAM_STRAIGHT_Q",
+    "DEFAULT_ENDPOINT",
+    "CramSettings",
+    "DriveSimSettings",
+    "Endpoints",
+    "ZenohSettings",
+    "add_zenoh_arguments",
+    "default_endpoints",
+    "load_settings",
+    "settings_from_args",
+]
+
+Role = Literal["server", "drive"]
+Mode = Literal["peer", "client"]
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+"""Where the server listens in peer mode, and where the router is expected in client mode."""
+
+CRAM_STRAIGHT_Q = (0.65,) + (0.0,) * 11
+"""CRAM's straight pose [m, rad x 11]: joint 1 (prismatic) at 0.65 m, the rest at 0."""
+
+_ROBOT_ID = re.compile(r"[A-Za-z0-9_-]+")
+
+
+class Endpoints(NamedTuple):
+    """Zenoh endpoints of one process."""
+
+    listen: list[str]
+    connect: list[str]
+
+
+def default_endpoints(role: Role, mode: Mode) -> Endpoints:
+    """Endpoints a process uses when none are configured.
+
+    Peer mode: the server listens on `DEFAULT_ENDPOINT` and the drive connects to it, so the
+    two find each other with multicast scouting off and no flag. Client mode: both connect
+    to a Zenoh router at `DEFAULT_ENDPOINT` and listen on nothing.
+
+    Raises:
+        InvalidInput: unknown role or mode.
+    """
+    if role not in ("server", "drive") or mode not in ("peer", "client"):
+        raise InvalidInput(f"no default endpoints for role {role!r} in mode {mode!r}")
+    if mode == "peer" and role == "server":
+        return Endpoints(listen=[DEFAULT_ENDPOINT], connect=[])
+    return Endpoints(listen=[], connect=[DEFAULT_ENDPOINT])
+
+
+# --- the base model and its sources --------------------------------------------------------
+
+_toml_values: ContextVar[dict[str, Any] | None] = ContextVar("_toml_values", default=None)
+
+
+class CramSettings(BaseSettings):
+    """Base of every settings model: `CRAM_` environment prefix, unknown fields forbidden.
+
+    Build instances with `load_settings` (or `settings_from_args`), which adds the TOML file
+    as the lowest-precedence source.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="CRAM_", extra="forbid", validate_default=True)
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        """Flags (init kwargs) > environment > TOML file; no .env file, no secrets dir."""
+        toml = _toml_values.get()
+        file_source = () if toml is None else (InitSettingsSource(settings_cls, toml),)
+        return (init_settings, env_settings, *file_source)
+
+
+def _split_list(value: Any) -> Any:
+    """Accept `"a,b"` or `'["a", "b"]'` (environment) as well as a list; drop empty items."""
+    if isinstance(value, str):
+        text = value.strip()
+        if text.startswith("["):
+            try:
+                value = json.loads(text)
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"not a JSON list: {exc}") from None
+        else:
+            value = text.split(",")
+    if isinstance(value, list | tuple):
+        return [v.strip() if isinstance(v, str) else v for v in value if v != ""]
+    return value
+
+
+class ZenohSettings(CramSettings):
+    """How a process joins the Zenoh bus.
+
+    `zenoh_listen` / `zenoh_connect` left unset take `default_endpoints(role, zenoh_mode)`,
+    except when a Zenoh config file is given: then they stay None and the file decides.
+
+    Attributes:
+        role: which process this is ("server" or "drive"); picks the default endpoints.
+    """
+
+    role: ClassVar[Role] = "server"
+
+    robot_id: str = Field("cram", description="robot id in the key expressions cram/<id>/...")
+    zenoh_mode: Mode = Field("peer", description="Zenoh session mode: peer or client")
+    zenoh_listen: Annotated[list[str] | None, NoDecode] = Field(
+        None, description="Zenoh endpoints to listen on, e.g. tcp/127.0.0.1:7447"
+    )
+    zenoh_connect: Annotated[list[str] | None, NoDecode] = Field(
+        None, description="Zenoh endpoints to connect to"
+    )
+    zenoh_config: Path | None = Field(None, description="a Zenoh JSON5 config file to start from")
+
+    @field_validator("robot_id")
+    @classmethod
+    def _check_robot_id(cls, value: str) -> str:
+        if not _ROBOT_ID.fullmatch(value):
+            raise ValueError(f"{value!r} may only contain letters, digits, '_' and '-'")
+        return value
+
+    @field_validator("zenoh_listen", "zenoh_connect", mode="before")
+    @classmethod
+    def _split_endpoints(cls, value: Any) -> Any:
+        return _split_list(value)
+
+    @field_validator("zenoh_config")
+    @classmethod
+    def _check_zenoh_config(cls, value: Path | None) -> Path | None:
+        if value is not None and not value.is_file():
+            raise ValueError(f"file not found: {value}")
+        return value
+
+    @model_validator(mode="after")
+    def _default_endpoints(self) -> ZenohSettings:
+        if self.zenoh_config is None:
+            defaults = default_endpoints(self.role, self.zenoh_mode)
+            if self.zenoh_listen is None:
+                self.zenoh_listen = defaults.listen
+            if self.zenoh_connect is None:
+                self.zenoh_connect = defaults.connect
+        return self
+
+
+class DriveSimSettings(ZenohSettings):
+    """The simulated drive (`cram-teleop drive-sim`)."""
+
+    role: ClassVar[Role] = "drive"
+
+    rate_hz: float = Field(500.0, gt=0.0, le=10_000.0, description="drive loop rate [Hz]")
+    time_constant_s: float = Field(
+        0.02, gt=0.0, description="first-order lag of each joint's position servo [s]"
+    )
+    watchdog_s: float = Field(
+        0.1, gt=0.0, description="stop when no valid command arrived for this long [s]"
+    )
+    lease_ms: int = Field(
+        500, ge=50, description="Zenoh lease [ms]: how fast peers notice this drive is gone"
+    )
+    initial_q: Annotated[list[float], NoDecode] = Field(
+        default_factory=lambda: list(CRAM_STRAIGHT_Q),
+        description="start-up joint positions [m or rad], comma-separated",
+    )
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO")
+
+    @field_validator("initial_q", mode="before")
+    @classmethod
+    def _split_q(cls, value: Any) -> Any:
+        return _split_list(value)
+
+
+# --- loading -------------------------------------------------------------------------------
+
+S = TypeVar("S", bound=CramSettings)
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise InvalidInput(f"config file not found: {path}")
+    try:
+        with path.open("rb") as f:
+            return tomllib.load(f)
+    except tomllib.TOMLDecodeError as exc:
+        raise InvalidInput(f"config file {path}: not valid TOML: {exc}") from None
+
+
+def _describe(cls: type[CramSettings], exc: ValidationError, config_file: Path | None) -> str:
+    lines = []
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err["loc"]) or "(settings)"
+        if err["type"] == "extra_forbidden":
+            source = f" in {config_file}" if config_file else ""
+            known = ", ".join(sorted(cls.model_fields))
+            lines.append(f"unknown setting {where!r}{source}; known settings: {known}")
+        else:
+            msg = err["msg"].removeprefix("Value error, ")
+            lines.append(f"{where}: {msg} (got {err.get('input')!r})")
+    return f"invalid {cls.__name__}: " + "; ".join(lines)
+
+
+def load_settings(
+    cls: type[S], overrides: dict[str, Any] | None = None, config_file: Path | None = None
+) -> S:
+    """Build settings `cls` from flags, environment, TOML file and defaults, in that order.
+
+    Args:
+        cls: the settings model (a `CramSettings` subclass).
+        overrides: values from command-line flags, only those the user actually passed.
+        config_file: a TOML file with flat keys named like the fields, or None.
+
+    Raises:
+        InvalidInput: the file is missing or not TOML, a key is unknown (the message names it
+            and lists the known ones), or a value is invalid (the message names the field).
+    """
+    toml = None if config_file is None else _read_toml(Path(config_file))
+    token = _toml_values.set(toml)
+    try:
+        return cls(**(overrides or {}))
+    except ValidationError as exc:
+        raise InvalidInput(_describe(cls, exc, config_file)) from None
+    finally:
+        _toml_values.reset(token)
+
+
+def settings_from_args(cls: type[S], args: argparse.Namespace) -> S:
+    """`load_settings` from a namespace parsed with `argparse.SUPPRESS` defaults.
+
+    Attributes named like `cls`'s fields are the overrides, `config` the TOML file; any other
+    attribute (a sub-command's `func`, ...) is ignored.
+    """
+    values = vars(args)
+    overrides = {k: v for k, v in values.items() if k in cls.model_fields}
+    return load_settings(cls, overrides, values.get("config"))
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the Zenoh and `--config` flags; an absent flag leaves its attribute unset.
+
+    Flags: `--robot-id ID`, `--zenoh-mode {peer,client}`, `--zenoh-listen ENDPOINT` and
+    `--zenoh-connect ENDPOINT` (repeatable; `''` alone gives an empty list),
+    `--zenoh-config FILE`, `--config FILE`.
+    """
+    sup = argparse.SUPPRESS
+    group = parser.add_argument_group("zenoh")
+    group.add_argument("--robot-id", default=sup, help="robot id in the keys (default: cram)")
+    group.add_argument(
+        "--zenoh-mode",
+        choices=["peer", "client"],
+        default=sup,
+        help="Zenoh session mode (default: peer)",
+    )
+    group.add_argument(
+        "--zenoh-listen",
+        action="append",
+        metavar="ENDPOINT",
+        default=sup,
+        help=f"endpoint to listen on, repeatable (default: server in peer mode "
+        f"{DEFAULT_ENDPOINT}, else none)",
+    )
+    group.add_argument(
+        "--zenoh-connect",
+        action="append",
+        metavar="ENDPOINT",
+        default=sup,
+        help=f"endpoint to connect to, repeatable (default: {DEFAULT_ENDPOINT}, "
+        "except the server in peer mode: none)",
+    )
+    group.add_argument(
+        "--zenoh-config",
+        type=Path,
+        metavar="FILE",
+        default=sup,
+        help="Zenoh JSON5 config file to start from",
+    )
+    parser.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE",
+        default=sup,
+        help="TOML settings file (flags > CRAM_* environment > file > defaults)",
+    )
+
+
+# --- the controller and the web server ------------------------------------------------------
+
+
+class ControllerSettings(ZenohSettings):
+    """The controller process (`cram-teleop controller`, started by `serve`)."""
+
+    role: ClassVar[Role] = "server"
+
+    rate_hz: float = Field(500.0, ge=50.0, le=1000.0, description="control loop rate [Hz]")
+    status_rate_hz: float = Field(
+        100.0, gt=0.0, le=1000.0, description="status publication rate [Hz]"
+    )
+    realtime: bool = Field(True, description="ask for SCHED_FIFO (falls back with a warning)")
+    enable_on_connect: bool = Field(
+        True, description="enable when the drive is first seen (never after a loss)"
+    )
+    urdf: Path | None = Field(None, description="robot URDF (default: CRAM)")
+    ee_frame: str | None = Field(None, description="end-effector frame of --urdf")
+    initial_q: Annotated[list[float], NoDecode] = Field(
+        default_factory=lambda: list(CRAM_STRAIGHT_Q),
+        description="joint positions assumed until the drive reports [m or rad]",
+    )
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO")
+
+    @field_validator("initial_q", mode="before")
+    @classmethod
+    def _split_initial_q(cls, value: Any) -> Any:
+        return _split_list(value)
+
+
+class ServeSettings(ControllerSettings):
+    """`cram-teleop serve`: the web process (scene and API) plus the supervised controller."""
+
+    host: str = Field("127.0.0.1", description="interface the API and the scene bind to")
+    api_port: int = Field(8000, ge=1, le=65535, description="HTTP/WebSocket API port")
+    viser_port: int = Field(8080, ge=1, le=65535, description="viser scene port")
+    token: str | None = Field(
+        None, min_length=8, description="API bearer token (generated if unset)"
+    )
+    headless: bool = Field(False, description="no browser scene (API only), e.g. for CI")
+    with_drive_sim: bool = Field(False, description="also start the simulated drive")
+    allowed_origins: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="extra Origins allowed on WebSockets (the server's own are always allowed)",
+    )
+    lease_timeout_s: float = Field(
+        3.0, gt=0.0, le=60.0, description="idle control-lease timeout [s]"
+    )
+
+    @field_validator("allowed_origins", mode="before")
+    @classmethod
+    def _split_origins(cls, value: Any) -> Any:
+        return _split_list(value)
+
+    @model_validator(mode="after")
+    def _exposed_needs_token(self) -> ServeSettings:
+        if self.host not in ("127.0.0.1", "localhost", "::1") and self.token is None:
+            raise ValueError(
+                f"binding to {self.host!r} exposes the robot beyond this machine: "
+                "pass --token (or CRAM_TOKEN) explicitly"
+            )
+        return self
+
+
+def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
+    """Flags of the controller process (and of `serve`, which passes them on)."""
+    add_zenoh_arguments(parser)
+    sup = argparse.SUPPRESS
+    g = parser.add_argument_group("controller")
+    g.add_argument("--rate-hz", type=float, default=sup, help="control rate [Hz], 50..1000 (500)")
+    g.add_argument("--status-rate-hz", type=float, default=sup, help="status rate [Hz] (100)")
+    g.add_argument(
+        "--no-realtime",
+        dest="realtime",
+        action="store_false",
+        default=sup,
+        help="do not ask for SCHED_FIFO",
+    )
+    g.add_argument(
+        "--no-enable-on-connect",
+        dest="enable_on_connect",
+        action="store_false",
+        default=sup,
+        help="wait for an explicit enable even at start-up",
+    )
+    g.add_argument("--urdf", type=Path, default=sup, help="robot URDF (default: CRAM)")
+    g.add_argument("--ee-frame", default=sup, help="end-effector frame of --urdf")
+    g.add_argument("--initial-q", default=sup, help="joint positions until the drive reports")
+    g.add_argument("--log-level", choices=["DEBUG", "INFO", "WARNING", "ERROR"], default=sup)
+
+
+def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
+    """Flags of `cram-teleop serve`."""
+    add_controller_arguments(parser)
+    sup = argparse.SUPPRESS
+    g = parser.add_argument_group("web")
+    g.add_argument("--host", default=sup, help="interface to bind (default 127.0.0.1)")
+    g.add_argument("--api-port", type=int, default=sup, help="API port (default 8000)")
+    g.add_argument("--viser-port", type=int, default=sup, help="viser scene port (default 8080)")
+    g.add_argument(
+        "--token", default=sup, help="API bearer token (default: CRAM_TOKEN or generated)"
+    )
+    g.add_argument("--headless", action="store_true", default=sup, help="no browser scene")
+    g.add_argument(
+        "--with-drive-sim",
+        action="store_true",
+        default=sup,
+        help="also start the simulated drive (what `make run` does)",
+    )
+    g.add_argument(
+        "--allowed-origin",
+        dest="allowed_origins",
+        action="append",
+        default=sup,
+        help="extra Origin allowed on WebSockets, repeatable",
+    )
