@@ -1,0 +1,226 @@
+"""Fault handling with real processes: the controller and the drive as subprocesses on Zenoh.
+
+The drive killed or hung -> DRIVE_LOST within 100 ms and no motion commands; back again ->
+no motion until re-enable, and no jump. The controller killed -> the drive stops by itself
+within 200 ms of the last command.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from cram_teleop.adapters import wire
+from cram_teleop.adapters.bus import JointBus, open_session
+from cram_teleop.adapters.ctrl_bus import ControllerClient
+
+N = 12
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def spawn(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "cram_teleop.cli", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+
+
+def stop_all(*procs: subprocess.Popen | None) -> None:
+    for p in procs:
+        if p is None or p.poll() is not None:
+            continue
+        try:
+            os.kill(p.pid, signal.SIGCONT)
+        except ProcessLookupError:
+            continue
+        p.terminate()
+        try:
+            p.wait(5)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
+
+
+class Observer:
+    """The test's own Zenoh session: the status stream and the command stream, time-stamped.
+
+    It connects to the controller's endpoint and listens on its own (`listen`), so that a drive
+    connecting to both stays visible when the controller dies.
+    """
+
+    def __init__(self, endpoint: str, listen: str | None = None):
+        self.session = open_session("peer", [listen] if listen else [], [endpoint])
+        self.client = ControllerClient(self.session, "cram")
+        self.bus = JointBus(self.session, "cram", N)
+        self.lock = threading.Lock()
+        self.statuses: list[tuple[float, dict]] = []
+        self.commands: list[tuple[float, wire.JointCommand]] = []
+        self.states: list[tuple[float, wire.JointState]] = []
+        self.client.add_status_listener(self._on_status)
+        self.bus.on_command(self._on_command)
+        self.bus.on_state(self._on_state)
+
+    def _on_status(self, st: dict) -> None:
+        with self.lock:
+            self.statuses.append((time.monotonic(), st))
+
+    def _on_command(self, cmd) -> None:
+        with self.lock:
+            self.commands.append((time.monotonic(), cmd))
+
+    def _on_state(self, state) -> None:
+        with self.lock:
+            self.states.append((time.monotonic(), state))
+
+    def first_status_after(
+        self, t0: float, pred, timeout: float = 3.0
+    ) -> tuple[float, dict] | None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                for t, st in self.statuses:
+                    if t >= t0 and pred(st):
+                        return t, st
+            time.sleep(0.005)
+        return None
+
+    def commands_after(self, t0: float) -> list[wire.JointCommand]:
+        with self.lock:
+            return [c for t, c in self.commands if t >= t0]
+
+    def close(self) -> None:
+        self.bus.close()
+        self.client.close()
+        self.session.close()
+
+
+@pytest.fixture
+def rig():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    own = f"tcp/127.0.0.1:{free_port()}"
+    controller = spawn("controller", "--zenoh-listen", endpoint, "--no-realtime")
+    obs = Observer(endpoint, listen=own)
+    drive = spawn("drive-sim", "--zenoh-connect", endpoint, "--zenoh-connect", own)
+    state = {"controller": controller, "drive": drive, "endpoint": endpoint}
+    try:
+        st = obs.client.wait_status(lambda s: s["drive_connected"] and s["enabled"], 20)
+        assert st is not None, "controller and drive did not connect"
+        yield obs, state
+    finally:
+        obs.close()
+        stop_all(state["drive"], state["controller"])
+
+
+def move_somewhere(obs: Observer) -> None:
+    st = obs.client.status
+    p = np.array(st["ee"]["position"])
+    obs.client.send_target(
+        {"position": (p + [0.15, 0.1, -0.2]).tolist(), "wxyz": st["ee"]["wxyz"]}, "test"
+    )
+    assert obs.client.wait_status(lambda s: s["code"] in ("TRACKING", "NEAR_SINGULAR"), 3)
+
+
+@pytest.mark.parametrize("fault", [signal.SIGKILL, signal.SIGSTOP], ids=["killed", "hung"])
+def test_drive_fault_is_detected_within_100ms_and_motion_stops(rig, fault):
+    obs, procs = rig
+    move_somewhere(obs)
+    time.sleep(0.3)
+    t_fault = time.monotonic()
+    os.kill(procs["drive"].pid, fault)
+    hit = obs.first_status_after(t_fault, lambda s: s["code"] == "DRIVE_LOST")
+    assert hit is not None, "no DRIVE_LOST"
+    latency = hit[0] - t_fault
+    assert latency <= 0.100, f"DRIVE_LOST after {latency * 1e3:.0f} ms"
+    time.sleep(0.2)
+    later = obs.commands_after(hit[0] + 0.01)
+    assert later, "the controller keeps publishing (hold commands)"
+    for cmd in later:
+        assert not cmd.flags & wire.Flags.ENABLED
+        assert np.all(cmd.velocity == 0.0)
+    positions = np.array([c.position for c in later])
+    assert np.ptp(positions, axis=0).max() == 0.0, "no motion while the drive is lost"
+
+
+def test_drive_back_needs_re_enable_and_does_not_jump(rig):
+    obs, procs = rig
+    move_somewhere(obs)
+    time.sleep(0.3)
+    procs["drive"].kill()
+    procs["drive"].wait(5)
+    assert obs.first_status_after(time.monotonic() - 1, lambda s: s["code"] == "DRIVE_LOST")
+    # a new drive starts at a different pose (its default straight pose)
+    procs["drive"] = spawn("drive-sim", "--zenoh-connect", procs["endpoint"])  # controller only
+    t_back = time.monotonic()
+    back = obs.first_status_after(t_back, lambda s: s["drive_connected"], timeout=15)
+    assert back is not None
+    time.sleep(0.5)
+    st = obs.client.status
+    assert st["code"] == "DRIVE_LOST" and not st["enabled"], "no motion until re-enable"
+    for cmd in obs.commands_after(back[0]):
+        assert not cmd.flags & wire.Flags.ENABLED
+    t_enable = time.monotonic()
+    obs.client.enable("test")
+    enabled = obs.first_status_after(t_enable, lambda s: s["enabled"])
+    assert enabled is not None
+    time.sleep(0.3)
+    measured = np.array(obs.client.status["q_measured"])
+    first = next(c for c in obs.commands_after(t_enable) if c.flags & wire.Flags.ENABLED)
+    # the first enabled command starts where the drive is, not at the old target
+    assert np.abs(first.position - measured).max() < 1e-3
+    assert obs.client.status["target"] is None
+
+
+def test_controller_killed_drive_stops_within_200ms(rig):
+    obs, procs = rig
+    move_somewhere(obs)
+    time.sleep(0.3)
+    procs["controller"].kill()
+    procs["controller"].wait(5)
+    with obs.lock:
+        last_cmd_t = obs.commands[-1][0]
+    deadline = time.monotonic() + 2.0
+    stopped_at = None
+    while time.monotonic() < deadline and stopped_at is None:
+        with obs.lock:
+            for t, s in obs.states:
+                if (
+                    t > last_cmd_t
+                    and s.flags & wire.Flags.WATCHDOG_STOP
+                    and np.all(s.velocity == 0)
+                ):
+                    stopped_at = t
+                    break
+        time.sleep(0.01)
+    assert stopped_at is not None, "the drive did not stop by itself"
+    assert stopped_at - last_cmd_t <= 0.200, (
+        f"stopped {1e3 * (stopped_at - last_cmd_t):.0f} ms after"
+    )
+
+
+def test_stop_latches_through_the_bus_and_enable_starts_no_motion(rig):
+    obs, _ = rig
+    move_somewhere(obs)
+    obs.client.stop("test")
+    assert obs.client.wait_status(lambda s: s["code"] == "ESTOP", 2)
+    time.sleep(0.3)
+    obs.client.enable("test")
+    st = obs.client.wait_status(lambda s: s["enabled"] and s["code"] != "ESTOP", 2)
+    assert st is not None and st["target"] is None
+    t0 = time.monotonic()
+    time.sleep(0.3)
+    moving = [c for c in obs.commands_after(t0) if np.any(c.velocity != 0)]
+    assert not moving
