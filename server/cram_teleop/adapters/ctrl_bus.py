@@ -159,7 +159,9 @@ class ControllerEndpoint:
         stats = self._loop.stats()
         d["loop"] = {
             "rate_hz": stats.rate_hz,
+            "period_error_median_s": stats.period_error_median_s,
             "period_error_p99_s": stats.period_error_p99_s,
+            "period_error_max_s": stats.period_error_max_s,
             "overruns": stats.overruns,
             "rate_setpoint_hz": self._loop.controller.config.rate_hz,
         }

@@ -34,6 +34,7 @@ log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 MAX_PENDING_EVENTS = 256
+STATS_REFRESH_S = 0.5  # how often the loop recomputes its timing statistics
 
 
 class Mailbox(Generic[T]):
@@ -136,6 +137,7 @@ class ControlLoop:
         self._thread: threading.Thread | None = None
         self._periods = collections.deque(maxlen=stats_window)
         self._overruns = 0
+        self._stats = LoopStats(math.nan, math.nan, math.nan, math.nan, 0)
         self._last_status: Status | None = None
         self._status_lock = threading.Lock()
 
@@ -189,11 +191,15 @@ class ControlLoop:
             return self._last_status
 
     def stats(self) -> LoopStats:
+        """Timing over the last `stats_window` ticks, refreshed by the loop about twice a
+        second (so reading it, from any thread, costs nothing in the loop's hot path)."""
+        return self._stats
+
+    def _compute_stats(self) -> LoopStats:
         periods = np.array(self._periods, dtype=float)
         if periods.size < 2:
             return LoopStats(math.nan, math.nan, math.nan, math.nan, self._overruns)
-        nominal = self.controller.config.dt
-        err = np.abs(periods - nominal)
+        err = np.abs(periods - self.controller.config.dt)
         return LoopStats(
             float(1.0 / periods.mean()),
             float(np.median(err)),
@@ -268,11 +274,15 @@ class ControlLoop:
         clock = time.perf_counter
         next_deadline = clock()
         last_start = None
+        stats_at = next_deadline
         while not self._stop_requested.is_set():
             dt = self.controller.config.dt
             now = clock()
             if last_start is not None:
                 self._periods.append(now - last_start)
+                if now - stats_at > STATS_REFRESH_S:
+                    self._stats = self._compute_stats()
+                    stats_at = now
             last_start = now
             try:
                 self.step_once()

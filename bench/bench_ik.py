@@ -1,0 +1,91 @@
+"""IK step benchmark: one cram_teleop.ik_step on CRAM beside its parts and two peers.
+
+One step = FK + Jacobian + damping measure + damped solve + null space + limits. Peers in the
+same run: a bare numpy DLS step (FK + J + 6x6 solve, nothing else: the floor), and one pink
+step (FrameTask + ConfigurationLimit, daqp). Single-threaded BLAS. Prints median and p99 [us].
+
+    python bench/bench_ik.py [--n 20000]
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pinocchio as pin  # noqa: E402
+
+from cram_teleop.core import measures  # noqa: E402
+from cram_teleop.core.ik import IKParams, ik_step  # noqa: E402
+from cram_teleop.core.robot import load_robot  # noqa: E402
+from cram_teleop.core.transforms import pose_error  # noqa: E402
+
+
+def timeit(fn, n: int) -> np.ndarray:
+    for _ in range(min(1000, n)):
+        fn()
+    out = np.empty(n)
+    clock = time.perf_counter_ns
+    for i in range(n):
+        t = clock()
+        fn()
+        out[i] = clock() - t
+    return out / 1e3
+
+
+def main(n: int = 20000) -> None:
+    robot = load_robot()
+    q = np.array([0.65, 0.51, -0.54, -0.3, 0.67, -0.84, 0.74, -0.89, 0.01, -0.54, -0.3, 0.34])
+    T_goal = robot.fk(q + 0.01)
+    dt = 0.002
+    tick = IKParams(max_linear_step=0.25 * dt, max_angular_step=1.0 * dt, alpha=0.5 * dt)
+    T, J = robot.kinematics(q)
+    block = measures.jacobian_block(J, robot.is_revolute)
+    I6 = np.eye(6)
+
+    def bare_dls():
+        Tc, Jc = robot.kinematics(q)
+        e = pose_error(T_goal, Tc)
+        return Jc.T @ np.linalg.solve(Jc @ Jc.T + 1e-4 * I6, e)
+
+    cases = {
+        "ik_step (controller tick: dt, a_max, null space)": lambda: ik_step(
+            robot, q, T_goal, tick, dt=dt, dq_prev=np.zeros(12)
+        ),
+        "ik_step (solver: position box only)": lambda: ik_step(robot, q, T_goal, IKParams()),
+        "  part: FK + Jacobian (pinocchio)": lambda: robot.kinematics(q),
+        "  part: pose error (log3)": lambda: pose_error(T_goal, T),
+        "  part: Delta_H of the 3x11 block": lambda: measures.harmonic_isotropy(block),
+        "peer: bare numpy DLS step": bare_dls,
+    }
+    try:
+        import pink
+        from pink.limits import ConfigurationLimit
+        from pink.tasks import FrameTask
+
+        conf = pink.Configuration(robot.model, robot.model.createData(), q.copy())
+        task = FrameTask(robot.ee_frame, position_cost=1.0, orientation_cost=1.0)
+        task.set_target(pin.SE3(T_goal))
+        limit = ConfigurationLimit(robot.model)
+        cases["peer: pink step (daqp)"] = lambda: pink.solve_ik(
+            conf, [task], dt, solver="daqp", limits=[limit], safety_break=False
+        )
+    except ImportError:
+        print("(pink not installed: `make bench` installs the bench extra)")
+    print(f"{n} calls each, times in microseconds\n")
+    print("| case | median | p99 |")
+    print("|---|---|---|")
+    for name, fn in cases.items():
+        t = timeit(fn, n)
+        print(f"| {name} | {np.median(t):.1f} | {np.percentile(t, 99):.1f} |")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=20000)
+    main(parser.parse_args().n)
