@@ -14,16 +14,16 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import argparse  # noqa: E402
-import time  # noqa: E402
+import argparse
+import time
 
-import numpy as np  # noqa: E402
-import pinocchio as pin  # noqa: E402
+import numpy as np
+import pinocchio as pin
 
-from cram_teleop.core import measures  # noqa: E402
-from cram_teleop.core.ik import IKParams, ik_step  # noqa: E402
-from cram_teleop.core.robot import load_robot  # noqa: E402
-from cram_teleop.core.transforms import pose_error  # noqa: E402
+from cram_teleop.core import measures
+from cram_teleop.core.ik import IKParams, ik_step
+from cram_teleop.core.robot import load_robot
+from cram_teleop.core.transforms import pose_error
 
 
 def timeit(fn, n: int) -> np.ndarray:

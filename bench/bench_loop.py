@@ -105,7 +105,11 @@ def latency(client: ControllerClient, bus: JointBus, trials: int) -> dict:
             lat.append(watch.first_motion - t0)
         client.wait_status(lambda s: s["code"] == "CONVERGED", 5)
     lat_ms = 1e3 * np.array(lat)
-    return {"n": len(lat), "p50_ms": float(np.median(lat_ms)), "p99_ms": float(np.percentile(lat_ms, 99))}
+    return {
+        "n": len(lat),
+        "p50_ms": float(np.median(lat_ms)),
+        "p99_ms": float(np.percentile(lat_ms, 99)),
+    }
 
 
 def tracking(client: ControllerClient, seconds: float) -> dict:
@@ -140,7 +144,9 @@ def start_load(api_port: int, viser_port: int, token: str, seconds: float):
     stop = threading.Event()
 
     def api_load():
-        with httpx.Client(base_url=f"http://127.0.0.1:{api_port}", headers={"Authorization": f"Bearer {token}"}) as c:
+        with httpx.Client(
+            base_url=f"http://127.0.0.1:{api_port}", headers={"Authorization": f"Bearer {token}"}
+        ) as c:
             next_t = time.perf_counter()
             while not stop.is_set():
                 try:
@@ -154,8 +160,14 @@ def start_load(api_port: int, viser_port: int, token: str, seconds: float):
         with sync_playwright() as p:
             b = p.chromium.launch(
                 executable_path="/usr/bin/chromium",
-                args=["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                      "--disable-component-update", "--disable-sync", "--no-first-run"],
+                args=[
+                    "--no-sandbox",
+                    "--disable-gpu",
+                    "--disable-background-networking",
+                    "--disable-component-update",
+                    "--disable-sync",
+                    "--no-first-run",
+                ],
             )
             pages = [b.new_page() for _ in range(3)]
             for page in pages:
@@ -164,7 +176,10 @@ def start_load(api_port: int, viser_port: int, token: str, seconds: float):
                 time.sleep(0.2)
             b.close()
 
-    threads = [threading.Thread(target=api_load, daemon=True), threading.Thread(target=browsers, daemon=True)]
+    threads = [
+        threading.Thread(target=api_load, daemon=True),
+        threading.Thread(target=browsers, daemon=True),
+    ]
     for t in threads:
         t.start()
     return stop, threads
@@ -185,7 +200,9 @@ def main(seconds: float = 10.0, trials: int = 40, load: bool = False) -> None:
                 if client.wait_status(lambda s: s["drive_connected"] and s["enabled"], 20) is None:
                     raise SystemExit("controller/drive did not start")
                 idle = sample_loop(client, seconds)
-                print(f"| {rate} Hz, idle | {idle['rate_hz']:.1f} | {idle['median_ms']:.3f} | {idle['p99_ms']:.3f} | {idle['max_ms']:.3f} |")
+                print(
+                    f"| {rate} Hz, idle | {idle['rate_hz']:.1f} | {idle['median_ms']:.3f} | {idle['p99_ms']:.3f} | {idle['max_ms']:.3f} |"
+                )
                 if rate == 500:
                     results["latency"] = latency(client, bus, trials)
                     results["tracking"] = tracking(client, seconds)
@@ -193,7 +210,9 @@ def main(seconds: float = 10.0, trials: int = 40, load: bool = False) -> None:
                 th.start()
                 busy = sample_loop(client, seconds)
                 th.join()
-                print(f"| {rate} Hz, tracking targets | {busy['rate_hz']:.1f} | {busy['median_ms']:.3f} | {busy['p99_ms']:.3f} | {busy['max_ms']:.3f} |")
+                print(
+                    f"| {rate} Hz, tracking targets | {busy['rate_hz']:.1f} | {busy['median_ms']:.3f} | {busy['p99_ms']:.3f} | {busy['max_ms']:.3f} |"
+                )
                 bus.close()
                 client.close()
         finally:
@@ -204,8 +223,16 @@ def main(seconds: float = 10.0, trials: int = 40, load: bool = False) -> None:
         token = "benchtoken123"
         api, viser, zport = free_port(), free_port(), free_port()
         serve = spawn(
-            "serve", "--with-drive-sim", "--api-port", str(api), "--viser-port", str(viser),
-            "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--token", token,
+            "serve",
+            "--with-drive-sim",
+            "--api-port",
+            str(api),
+            "--viser-port",
+            str(viser),
+            "--zenoh-listen",
+            f"tcp/127.0.0.1:{zport}",
+            "--token",
+            token,
             env=dict(os.environ),
         )
         try:
@@ -213,12 +240,16 @@ def main(seconds: float = 10.0, trials: int = 40, load: bool = False) -> None:
                 client = ControllerClient(session, "cram")
                 client.wait_status(lambda s: s["drive_connected"] and s["enabled"], 30)
                 base = sample_loop(client, seconds)
-                print(f"| 500 Hz, serve with scene, no clients | {base['rate_hz']:.1f} | {base['median_ms']:.3f} | {base['p99_ms']:.3f} | {base['max_ms']:.3f} |")
+                print(
+                    f"| 500 Hz, serve with scene, no clients | {base['rate_hz']:.1f} | {base['median_ms']:.3f} | {base['p99_ms']:.3f} | {base['max_ms']:.3f} |"
+                )
                 stop, threads = start_load(api, viser, token, seconds)
                 time.sleep(3)
                 loaded = sample_loop(client, seconds)
                 stop.set()
-                print(f"| 500 Hz, 3 browsers + 200 req/s API | {loaded['rate_hz']:.1f} | {loaded['median_ms']:.3f} | {loaded['p99_ms']:.3f} | {loaded['max_ms']:.3f} |")
+                print(
+                    f"| 500 Hz, 3 browsers + 200 req/s API | {loaded['rate_hz']:.1f} | {loaded['median_ms']:.3f} | {loaded['p99_ms']:.3f} | {loaded['max_ms']:.3f} |"
+                )
                 for t in threads:
                     t.join(10)
                 client.close()
@@ -226,17 +257,23 @@ def main(seconds: float = 10.0, trials: int = 40, load: bool = False) -> None:
             serve.terminate()
             serve.wait(10)
     lat = results["latency"]
-    print(f"\ntarget -> first command (another process), {lat['n']} trials at 500 Hz: "
-          f"p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms (target: <= 2 + 1 = 3 ms)")
+    print(
+        f"\ntarget -> first command (another process), {lat['n']} trials at 500 Hz: "
+        f"p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms (target: <= 2 + 1 = 3 ms)"
+    )
     tr = results["tracking"]
-    print(f"drive tracking during a sweep: prismatic p99 {tr['prismatic_mm_p99']:.2f} mm, "
-          f"revolute p99 {tr['revolute_deg_p99']:.3f} deg, max {tr['revolute_deg_max']:.3f} deg")
+    print(
+        f"drive tracking during a sweep: prismatic p99 {tr['prismatic_mm_p99']:.2f} mm, "
+        f"revolute p99 {tr['revolute_deg_p99']:.3f} deg, max {tr['revolute_deg_max']:.3f} deg"
+    )
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--trials", type=int, default=40)
-    parser.add_argument("--load", action="store_true", help="also run serve under browser + API load")
+    parser.add_argument(
+        "--load", action="store_true", help="also run serve under browser + API load"
+    )
     a = parser.parse_args()
     main(a.seconds, a.trials, a.load)

@@ -16,16 +16,16 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import argparse  # noqa: E402
-import math  # noqa: E402
-import time  # noqa: E402
+import argparse
+import math
+import time
 
-import numpy as np  # noqa: E402
-import pinocchio as pin  # noqa: E402
+import numpy as np
+import pinocchio as pin
 
-from cram_teleop.core.ik import IKParams, NullSpace, solve  # noqa: E402
-from cram_teleop.core.robot import load_robot  # noqa: E402
-from cram_teleop.core.transforms import pose_error  # noqa: E402
+from cram_teleop.core.ik import IKParams, NullSpace, solve
+from cram_teleop.core.robot import load_robot
+from cram_teleop.core.transforms import pose_error
 
 TOL_P = 1e-4
 TOL_R = math.radians(0.1)
@@ -115,10 +115,22 @@ def main(targets: int = 500, seed: int = 0, with_pink: bool = True) -> None:
     print("|---|---|---|---|---|---|")
     times, ok, iters, restarts = run_cram(robot, q0, Ts)
     row("cram_teleop.solve (paper, eq. 21)", times, ok, targets, iters, f"{restarts} restarted")
-    times, ok, iters, restarts = run_cram(robot, q0, Ts, IKParams(max_linear_step=0.3, max_angular_step=1.0, null_space=NullSpace.NONE))
+    times, ok, iters, restarts = run_cram(
+        robot,
+        q0,
+        Ts,
+        IKParams(max_linear_step=0.3, max_angular_step=1.0, null_space=NullSpace.NONE),
+    )
     row("cram_teleop.solve, no null space", times, ok, targets, iters, f"{restarts} restarted")
     times, ok, iters, bad = run_plain_dls(robot, q0, Ts)
-    row("plain DLS (no limits, no null space)", times, ok, targets, iters, f"{bad} reached but out of limits")
+    row(
+        "plain DLS (no limits, no null space)",
+        times,
+        ok,
+        targets,
+        iters,
+        f"{bad} reached but out of limits",
+    )
     if with_pink:
         times, ok, iters = run_pink(robot, q0, Ts)
         row("pink 4 + daqp (FrameTask + ConfigurationLimit)", times, ok, targets, iters, "")

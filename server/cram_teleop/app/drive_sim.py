@@ -27,7 +27,6 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from typing import Generic, TypeVar
 
 import numpy as np
 
@@ -37,38 +36,11 @@ from cram_teleop.app.settings import (
     add_zenoh_arguments,
     settings_from_args,
 )
+from cram_teleop.control.loop import Mailbox, try_realtime_priority
 from cram_teleop.core.drive_model import DriveModel
 from cram_teleop.errors import CramError
 
 log = logging.getLogger("cram_teleop.drive_sim")
-
-T = TypeVar("T")
-
-
-class Mailbox(Generic[T]):
-    """A one-slot, thread-safe mailbox: `put` overwrites, `take` empties.
-
-    Attributes:
-        overwritten: how many items were replaced before being taken.
-    """
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._item: T | None = None
-        self.overwritten = 0
-
-    def put(self, item: T) -> None:
-        """Store `item`, replacing one not yet taken."""
-        with self._lock:
-            if self._item is not None:
-                self.overwritten += 1
-            self._item = item
-
-    def take(self) -> T | None:
-        """The newest item, or None if nothing arrived since the last take."""
-        with self._lock:
-            item, self._item = self._item, None
-            return item
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -256,6 +228,7 @@ def run(args: argparse.Namespace) -> int:
                 settings.time_constant_s,
                 settings.watchdog_s,
             )
+            try_realtime_priority()  # the simulated drive keeps its rate on a busy machine
             _loop(settings, model, bus, mailbox, stop)
     except BusError as exc:
         log.error("%s", exc)

@@ -38,19 +38,28 @@ STATS_REFRESH_S = 0.5  # how often the loop recomputes its timing statistics
 
 
 class Mailbox(Generic[T]):
-    """A thread-safe one-slot mailbox: `put` replaces, `take` empties."""
+    """A thread-safe one-slot mailbox: `put` replaces, `take` empties.
 
-    __slots__ = ("_item", "_lock")
+    Attributes:
+        overwritten: how many items were replaced before being taken.
+    """
+
+    __slots__ = ("_item", "_lock", "overwritten")
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._item: T | None = None
+        self.overwritten = 0
 
     def put(self, item: T) -> None:
+        """Store `item`, replacing one not yet taken."""
         with self._lock:
+            if self._item is not None:
+                self.overwritten += 1
             self._item = item
 
     def take(self) -> T | None:
+        """The newest item, or None if nothing arrived since the last take."""
         with self._lock:
             item, self._item = self._item, None
         return item
