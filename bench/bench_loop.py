@@ -46,6 +46,12 @@ def spawn(*args: str, env=None) -> subprocess.Popen:
     )
 
 
+def row(name: str, r: dict) -> None:
+    print(
+        f"| {name} | {r['rate_hz']:.1f} | {r['median_ms']:.3f} | {r['p99_ms']:.3f} | {r['max_ms']:.3f} |"
+    )
+
+
 def sample_loop(client: ControllerClient, seconds: float) -> dict:
     """The controller's own timing statistics, sampled over `seconds` (worst of the samples)."""
     end = time.monotonic() + seconds

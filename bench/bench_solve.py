@@ -56,7 +56,8 @@ def run_plain_dls(robot, q0, targets, lam=1e-4, max_iter=100):
     for T in targets:
         t = time.perf_counter()
         q = q0.copy()
-        for k in range(max_iter):
+        k = 0
+        for k in range(max_iter):  # noqa: B007 (k is reported)
             T_c, J = robot.kinematics(q)
             e = pose_error(T, T_c)
             if np.linalg.norm(e[:3]) <= TOL_P and np.linalg.norm(e[3:]) <= TOL_R:
