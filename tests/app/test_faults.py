@@ -224,3 +224,44 @@ def test_stop_latches_through_the_bus_and_enable_starts_no_motion(rig):
     time.sleep(0.3)
     moving = [c for c in obs.commands_after(t0) if np.any(c.velocity != 0)]
     assert not moving
+
+
+HUNG_SUBSCRIBER = """
+import sys, time, zenoh
+conf = zenoh.Config()
+conf.insert_json5("mode", '"peer"')
+conf.insert_json5("connect/endpoints", '["%s"]')
+conf.insert_json5("scouting/multicast/enabled", "false")
+with zenoh.open(conf) as s:
+    sub = s.declare_subscriber("cram/cram/joint/command", lambda sample: time.sleep(10))
+    print("ready", flush=True)
+    time.sleep(60)
+"""
+
+
+def test_a_hung_subscriber_does_not_stretch_the_loop(rig):
+    obs, procs = rig
+    move_somewhere(obs)
+    sub = subprocess.Popen(
+        [sys.executable, "-c", HUNG_SUBSCRIBER % procs["endpoint"]],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert sub.stdout.readline().strip() == "ready"
+        time.sleep(0.5)
+        os.kill(sub.pid, signal.SIGSTOP)  # hung: its socket fills up, nobody reads it
+        t0 = time.monotonic()
+        time.sleep(3.0)  # the loop statistics cover the last 2000 ticks = 4 s at 500 Hz
+        st = obs.first_status_after(t0 + 2.9, lambda s: True)
+        assert st is not None
+        loop = st[1]["loop"]
+        assert loop["rate_hz"] == pytest.approx(500, rel=0.02)
+        assert loop["period_error_p99_s"] < 2e-3, loop
+        with obs.lock:
+            recent = [c for t, c in obs.commands if t > t0 + 1.0]
+        assert len(recent) > 0.8 * 500 * 1.9  # commands kept flowing to the others
+    finally:
+        os.kill(sub.pid, signal.SIGCONT)
+        sub.kill()
+        sub.wait(5)

@@ -76,7 +76,7 @@ class Supervised:
 
     def _spawn(self) -> None:
         self._starts.append(time.monotonic())
-        self.proc = subprocess.Popen(self.argv, env=self.env)
+        self.proc = subprocess.Popen(self.argv, env=self.env, preexec_fn=_die_with_parent)
         log.info("started %s (pid %d)", self.name, self.proc.pid)
 
     def _watch(self) -> None:
@@ -119,6 +119,19 @@ class Supervised:
                 proc.wait()
         if self._thread is not None:
             self._thread.join(timeout=1.0)
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: ask Linux to SIGTERM it when the parent dies, so that a
+    `serve` killed with SIGKILL leaves no controller or drive behind (no-op elsewhere)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        PR_SET_PDEATHSIG = 1
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
 
 
 def cram_command(subcommand: str, *args: str) -> list[str]:

@@ -28,11 +28,11 @@ import numpy as np
 
 from cram_teleop.control.config import ControllerConfig
 from cram_teleop.core import measures
-from cram_teleop.core.ik import DampingMeasure, ik_step
+from cram_teleop.core.ik import DampingMeasure, block_index, ik_step
 from cram_teleop.core.inputs import JointJog, PoseTarget, TwistJog
 from cram_teleop.core.limits import step_bounds
 from cram_teleop.core.robot import Robot
-from cram_teleop.core.transforms import matrix_to_wxyz, pose_error
+from cram_teleop.core.transforms import matrix_to_wxyz
 
 INVALID_INPUT_HOLD_S = 0.25  # how long INVALID_INPUT stays the status after a rejection
 AT_LIMIT_EPS = 1e-6  # [m or rad] closer than this to a limit counts as at it
@@ -231,6 +231,7 @@ class Controller:
         self._limits = config.joint_limits(self.robot)
         self._params = config.tick_params()
         self._W = config.ik.W
+        self._block_index = block_index(self.robot.is_revolute, config.ik.rows, config.ik.cols)
 
     # --- the tick -----------------------------------------------------------------------
 
@@ -413,9 +414,8 @@ class Controller:
                 T, J, dq, lam = r.T_base_ee, r.J_base, r.dq, r.lam
                 if self._config.ik.damping is DampingMeasure.HARMONIC:
                     harmonic = r.measure
-            if s.target is not None and s.mode is Mode.TARGET:
-                e = pose_error(s.target.T_base_target, T)
-                err_p, err_r = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
+                if s.mode is Mode.TARGET:
+                    err_p, err_r = r.error_position, r.error_rotation
         dq = self._limit_ee_speed(T, J, dq, dt, lo, hi)
         q_next = np.clip(s.q + dq, self._limits.q_min, self._limits.q_max)
         dq = q_next - s.q
@@ -475,6 +475,8 @@ class Controller:
             return float(np.linalg.norm(self.robot.fk(s.q + c)[:3, 3] - T[:3, 3]))
 
         cand = np.clip(dq * scale, lo, hi) if scale < 1.0 else dq
+        if not cand.any():
+            return cand
         for _ in range(3):
             moved = displacement(cand)
             if moved <= v_lim:
@@ -503,7 +505,7 @@ class Controller:
     ) -> Status:
         s = self._s
         cfg = self._config
-        block = measures.jacobian_block(J, self.robot.is_revolute, cfg.ik.rows, cfg.ik.cols)
+        block = J[self._block_index]
         m = measures.all_measures(block, self._W) if self._detail else None
         if code is None:
             if harmonic is None:

@@ -172,8 +172,7 @@ def damping_lambda(
         return 0.0, math.nan
     if kind is DampingMeasure.CONSTANT:
         return params.constant_lambda, math.nan
-    rows, cols = _block_index(is_revolute.tobytes(), params.rows, params.cols)
-    block = J_base[rows, cols]
+    block = J_base[block_index(is_revolute, params.rows, params.cols)]
     if kind is DampingMeasure.HARMONIC:
         value = measures.harmonic_isotropy(block)
     elif kind is DampingMeasure.WHIM:
@@ -231,6 +230,15 @@ def _block_index(mask_bytes: bytes, rows: str, cols: str) -> tuple[slice, slice 
     if idx.size and np.all(np.diff(idx) == 1):
         return _block_rows(rows), slice(int(idx[0]), int(idx[-1]) + 1)
     return _block_rows(rows), idx
+
+
+def block_index(is_revolute: np.ndarray, rows: str, cols: str) -> tuple[slice, slice | np.ndarray]:
+    """Index of a measure's Jacobian block: `J_base[block_index(...)]` is the block.
+
+    Same selection as `measures.jacobian_block`, but cached, and a view when the columns are
+    contiguous (CRAM's revolute joints are), so it costs nothing per tick.
+    """
+    return _block_index(is_revolute.tobytes(), rows, cols)
 
 
 def _block_rows(rows: str) -> slice:

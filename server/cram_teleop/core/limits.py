@@ -88,14 +88,17 @@ def step_bounds(
     adt2 = limits.a_max * dt * dt
     # Braking: after the step at speed dq/dt, the stopping distance (dq/dt)^2 / (2 a) must fit
     # in what remains: dq^2 / (2 a dt^2) <= d - dq  =>  dq <= adt2 (sqrt(1 + 2 d / adt2) - 1).
-    with np.errstate(invalid="ignore"):
-        brake_hi = adt2 * (np.sqrt(1.0 + 2.0 * np.maximum(hi, 0.0) / adt2) - 1.0)
-        brake_lo = -adt2 * (np.sqrt(1.0 + 2.0 * np.maximum(-lo, 0.0) / adt2) - 1.0)
-    hi = np.minimum(hi, brake_hi)
-    lo = np.maximum(lo, brake_lo)
-    # Outside the limits already: head back in, no faster than the velocity limit.
-    lo = np.where(lo > 0.0, np.minimum(lo, vdt), lo)
-    hi = np.where(hi < 0.0, np.maximum(hi, -vdt), hi)
+    # It can only bind within v_max^2 / (2 a_max) + v_max dt of a limit: skip it elsewhere.
+    zone = vdt * vdt / (2.0 * adt2) + vdt
+    if (hi < zone).any() or (lo > -zone).any():
+        with np.errstate(invalid="ignore"):
+            brake_hi = adt2 * (np.sqrt(1.0 + 2.0 * np.maximum(hi, 0.0) / adt2) - 1.0)
+            brake_lo = -adt2 * (np.sqrt(1.0 + 2.0 * np.maximum(-lo, 0.0) / adt2) - 1.0)
+        hi = np.minimum(hi, brake_hi)
+        lo = np.maximum(lo, brake_lo)
+        # Outside the limits already: head back in, no faster than the velocity limit.
+        lo = np.where(lo > 0.0, np.minimum(lo, vdt), lo)
+        hi = np.where(hi < 0.0, np.maximum(hi, -vdt), hi)
     lo, hi = _intersect(lo, hi, -vdt, vdt)
     if dq_prev is not None:
         lo, hi = _intersect(lo, hi, dq_prev - adt2, dq_prev + adt2)
