@@ -17,6 +17,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "drive-sim": ("cram_teleop.app.drive_sim", "run the simulated drive"),
     "demo": ("cram_teleop.app.demo", "solve a few IK targets and print the figures"),
     "gen-urdf": ("cram_teleop.app.gen_urdf", "regenerate robot_description/cram/cram.urdf"),
+    "router": ("cram_teleop.app.router", "run a Zenoh router with our config"),
 }
 
 

@@ -129,7 +129,7 @@ def move_somewhere(obs: Observer) -> None:
     st = obs.client.status
     p = np.array(st["ee"]["position"])
     obs.client.send_target(
-        {"position": (p + [0.15, 0.1, -0.2]).tolist(), "wxyz": st["ee"]["wxyz"]}, "test"
+        {"position": (p + np.array([0.15, 0.1, -0.2])).tolist(), "wxyz": st["ee"]["wxyz"]}, "test"
     )
     assert obs.client.wait_status(lambda s: s["code"] in ("TRACKING", "NEAR_SINGULAR"), 3)
 

@@ -504,7 +504,6 @@ class Controller:
         self, now, code, T, J, lam, err_p, err_r, *, saturated: bool, harmonic: float | None = None
     ) -> Status:
         s = self._s
-        cfg = self._config
         block = J[self._block_index]
         m = measures.all_measures(block, self._W) if self._detail else None
         if code is None:
