@@ -18,6 +18,7 @@ Numerical rank:
 from __future__ import annotations
 
 import math
+import weakref
 from typing import Literal, NamedTuple, get_args
 
 import numpy as np
@@ -255,6 +256,10 @@ def all_measures(J: ArrayLike, W: ArrayLike | None = None) -> Measures:
     return _spectral(J, None if W is None else validate_weight(W, J.shape[-2]))
 
 
+_VALIDATED: weakref.WeakValueDictionary[int, np.ndarray] = weakref.WeakValueDictionary()
+"""Arrays returned by `validate_weight`, so that passing one back costs nothing."""
+
+
 def validate_weight(W: ArrayLike, m: int) -> NDArray[np.float64]:
     """Check a task weight matrix W for Δ_W (eq. 18) and return a read-only copy.
 
@@ -264,12 +269,16 @@ def validate_weight(W: ArrayLike, m: int) -> NDArray[np.float64]:
         m: task-space dimension, the number of rows of the Jacobian block.
 
     Returns:
-        The symmetrised float64 copy (W + Wᵀ) / 2 (m, m), read-only.
+        The symmetrised float64 copy (W + Wᵀ) / 2 (m, m), read-only. Passing that copy back
+        in (e.g. the W of `IKParams`, validated once) returns it at once: validate at the
+        boundary, then trust.
 
     Raises:
         ValueError: naming the first failed check: non-finite entries, not a 2-D square matrix,
             wrong size, not symmetric, not positive semi-definite, or all zero (trace 0).
     """
+    if _VALIDATED.get(id(W)) is W and W.shape == (m, m) and not W.flags.writeable:
+        return W  # this very array was validated before (and is read-only): trust it
     W = np.array(W, dtype=_F64)
     if not np.isfinite(W).all():
         raise ValueError("W has non-finite entries (NaN or infinity)")
@@ -288,6 +297,7 @@ def validate_weight(W: ArrayLike, m: int) -> NDArray[np.float64]:
     if lowest < -1e-12 * scale:
         raise ValueError(f"W is not positive semi-definite: smallest eigenvalue {lowest:.3g}")
     W.setflags(write=False)
+    _VALIDATED[id(W)] = W
     return W
 
 
