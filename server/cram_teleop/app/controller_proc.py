@@ -42,10 +42,25 @@ def build_controller(settings: ControllerSettings) -> Controller:
     return Controller(robot, config, q0, enable_on_connect=settings.enable_on_connect)
 
 
+def start_recorder(settings: ControllerSettings, controller: Controller):
+    """A started `SessionRecorder` writing a new file in `settings.data_dir`."""
+    from cram_teleop.adapters.recorder import SessionRecorder, new_session_path, robot_info
+
+    path = new_session_path(settings.data_dir)
+    info = robot_info(controller.robot, settings.urdf, settings.ee_frame)
+    recorder = SessionRecorder(path, controller, info, notes={"robot_id": settings.robot_id})
+    log.info("recording the session to %s", path)
+    return recorder.start()
+
+
 def serve_controller(settings: ControllerSettings, stop: threading.Event, ready=None) -> int:
     """Run the controller until `stop` is set. Returns an exit code."""
     controller = build_controller(settings)
     n = controller.robot.n
+    if settings.realtime:
+        # Before the session opens, so that Zenoh's receive threads inherit the priority too:
+        # a state message stuck behind web-side work would look like a lost drive.
+        try_realtime_priority()
     with open_session(
         settings.zenoh_mode, settings.zenoh_listen, settings.zenoh_connect, settings.zenoh_config
     ) as session:
@@ -64,8 +79,9 @@ def serve_controller(settings: ControllerSettings, stop: threading.Event, ready=
         bus.on_state(on_state)
         bus.watch_alive("drive", loop.submit_drive_alive)
         bus.declare_alive("server")
-        if settings.realtime:
-            try_realtime_priority()
+        recorder = start_recorder(settings, controller) if settings.record else None
+        if recorder is not None:
+            loop.add_tick_hook(recorder.on_tick)
         loop.start()
         log.info(
             "controller running at %.0f Hz, robot id %r, zenoh %s listen=%s connect=%s",
@@ -87,6 +103,8 @@ def serve_controller(settings: ControllerSettings, stop: threading.Event, ready=
                 )
         finally:
             loop.stop()
+            if recorder is not None:
+                recorder.close()
             endpoint.close()
             bus.close()
     return 0

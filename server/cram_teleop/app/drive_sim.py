@@ -197,6 +197,9 @@ def run(args: argparse.Namespace) -> int:
 
     stop = threading.Event()
     previous = _install_stop_handlers(stop)
+    # Before the session opens, so Zenoh's threads inherit it: the simulated drive keeps its
+    # rate on a busy machine (falls back with a warning where refused).
+    try_realtime_priority()
     try:
         log.info(
             "opening zenoh %s session: listen %s, connect %s",
@@ -228,7 +231,6 @@ def run(args: argparse.Namespace) -> int:
                 settings.time_constant_s,
                 settings.watchdog_s,
             )
-            try_realtime_priority()  # the simulated drive keeps its rate on a busy machine
             _loop(settings, model, bus, mailbox, stop)
     except BusError as exc:
         log.error("%s", exc)
