@@ -18,6 +18,14 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("cram_teleop.app.demo", "solve a few IK targets and print the figures"),
     "gen-urdf": ("cram_teleop.app.gen_urdf", "regenerate robot_description/cram/cram.urdf"),
     "router": ("cram_teleop.app.router", "run a Zenoh router with our config"),
+    "replay": ("cram_teleop.app.replay", "replay a recorded session through the controller"),
+    "plot": ("cram_teleop.app.research_cli.plot", "plot a recorded session (Fig. 6/7 style)"),
+    "figures": ("cram_teleop.app.research_cli.figures", "draw the paper's Figs. 3, 4, 6 and 7"),
+    "compare-damping": (
+        "cram_teleop.app.research_cli.compare_damping",
+        "compare the damping choices on the same trajectories",
+    ),
+    "workspace": ("cram_teleop.app.research_cli.workspace", "map the WHIM over the workspace"),
 }
 
 

@@ -40,6 +40,8 @@ _CONTROLLER_FIELDS = (
     "urdf",
     "ee_frame",
     "initial_q",
+    "record",
+    "data_dir",
     "log_level",
 )
 

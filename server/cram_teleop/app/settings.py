@@ -350,6 +350,8 @@ class ControllerSettings(ZenohSettings):
         default_factory=lambda: list(CRAM_STRAIGHT_Q),
         description="joint positions assumed until the drive reports [m or rad]",
     )
+    record: bool = Field(True, description="record every tick to an MCAP file in data_dir")
+    data_dir: Path = Field(Path("data"), description="folder of the session recordings")
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO")
 
     @field_validator("initial_q", mode="before")
@@ -416,6 +418,16 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--urdf", type=Path, default=sup, help="robot URDF (default: CRAM)")
     g.add_argument("--ee-frame", default=sup, help="end-effector frame of --urdf")
     g.add_argument("--initial-q", default=sup, help="joint positions until the drive reports")
+    g.add_argument(
+        "--no-record",
+        dest="record",
+        action="store_false",
+        default=sup,
+        help="do not record the session (default: one MCAP file per session in --data-dir)",
+    )
+    g.add_argument(
+        "--data-dir", type=Path, default=sup, help="folder of the session recordings (data)"
+    )
     g.add_argument("--log-level", choices=["DEBUG", "INFO", "WARNING", "ERROR"], default=sup)
 
 

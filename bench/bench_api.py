@@ -1,0 +1,128 @@
+"""API throughput and latency: GET /state and PUT /target on loopback.
+
+Starts `cram-teleop serve --headless --with-drive-sim` (or uses `--url`/`--token` of a
+running one), then sends a bounded load from a few concurrent httpx clients (keep-alive,
+one per thread) and prints requests per second and p50/p99 latency per endpoint::
+
+    .venv/bin/python bench/bench_api.py --requests 2000 --concurrency 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import threading
+import time
+from collections.abc import Callable
+
+import httpx
+import numpy as np
+
+from cram_teleop.testing import CramServer
+
+
+def run_load(
+    make_request: Callable[[httpx.Client], httpx.Response],
+    base_url: str,
+    token: str,
+    requests: int,
+    concurrency: int,
+    expect_status: int,
+) -> tuple[float, np.ndarray]:
+    """Send `requests` requests over `concurrency` threads.
+
+    Returns:
+        (requests per second, latencies [s] of every request).
+    """
+    per_thread = [
+        requests // concurrency + (i < requests % concurrency) for i in range(concurrency)
+    ]
+    latencies: list[list[float]] = [[] for _ in range(concurrency)]
+    errors: list[str] = []
+    start = threading.Barrier(concurrency + 1)
+
+    def worker(i: int) -> None:
+        with httpx.Client(
+            base_url=base_url, headers={"Authorization": f"Bearer {token}"}, timeout=10.0
+        ) as http:
+            for _ in range(5):  # warm the connection
+                make_request(http)
+            start.wait()
+            out = latencies[i]
+            for _ in range(per_thread[i]):
+                t0 = time.perf_counter()
+                r = make_request(http)
+                out.append(time.perf_counter() - t0)
+                if r.status_code != expect_status:
+                    errors.append(f"HTTP {r.status_code}: {r.text[:200]}")
+
+    threads = [threading.Thread(target=worker, args=(i,)) for i in range(concurrency)]
+    for t in threads:
+        t.start()
+    start.wait()
+    t0 = time.perf_counter()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - t0
+    if errors:
+        raise SystemExit(f"{len(errors)} unexpected answers, first: {errors[0]}")
+    flat = np.array([x for per in latencies for x in per])
+    return requests / wall, flat
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark and print the table."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--url", help="a running server (default: start one)")
+    parser.add_argument("--token", help="its token (with --url)")
+    parser.add_argument("--requests", type=int, default=2000, help="per endpoint (2000)")
+    parser.add_argument("--concurrency", type=int, default=4, help="client threads (4)")
+    args = parser.parse_args(argv)
+    if args.requests < args.concurrency or args.concurrency < 1:
+        parser.error("need --requests >= --concurrency >= 1")
+
+    server = None
+    if args.url:
+        if not args.token:
+            parser.error("--url needs --token")
+        url, token = args.url.rstrip("/"), args.token
+    else:
+        server = CramServer().start()
+        url, token = server.url, server.token
+    try:
+        with httpx.Client(
+            base_url=url + "/api/v1", headers={"Authorization": f"Bearer {token}"}, timeout=10
+        ) as http:
+            home = http.get("/state").json()["ee"]
+        base = url + "/api/v1"
+        cases = [
+            ("GET /state", lambda h: h.get("/state"), 200),
+            ("PUT /target", lambda h: h.put("/target", json=home), 202),
+        ]
+        rows = []
+        for name, request, status in cases:
+            rps, lat = run_load(request, base, token, args.requests, args.concurrency, status)
+            rows.append(
+                (
+                    name,
+                    len(lat),
+                    rps,
+                    1e3 * float(np.percentile(lat, 50)),
+                    1e3 * float(np.percentile(lat, 99)),
+                    1e3 * statistics.fmean(lat),
+                )
+            )
+    finally:
+        if server is not None:
+            server.stop()
+
+    print(f"\nloopback, {args.concurrency} concurrent keep-alive clients, {url}")
+    header = f"{'endpoint':<12} {'requests':>8} {'req/s':>8} {'p50 [ms]':>9} {'p99 [ms]':>9} "
+    print(header + f"{'mean [ms]':>9}")
+    for name, n, rps, p50, p99, mean in rows:
+        print(f"{name:<12} {n:>8d} {rps:>8.0f} {p50:>9.2f} {p99:>9.2f} {mean:>9.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

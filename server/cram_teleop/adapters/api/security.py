@@ -1,0 +1,237 @@
+"""Access control of the API: the bearer token, the WebSocket Origin allow-list, body limits.
+
+* HTTP: `Authorization: Bearer <token>` on every endpoint except `/api/v1/health`, the console
+  page and its assets; compared in constant time (`secrets.compare_digest`). A missing or
+  wrong token is a 401 with `WWW-Authenticate: Bearer`.
+* WebSocket: the token as the query parameter `token`, as a subprotocol `bearer.<token>`
+  (what a browser can send) or as the Authorization header; and a browser's `Origin` must be
+  the server's own (http://host:api_port), the viser scene's, or one of `allowed_origins`.
+  A request without `Origin` (not a browser) is allowed: it still needs the token.
+* Bodies: larger than 64 KiB is a 413, decided on Content-Length and on the bytes actually
+  streamed, before anything parses them.
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+from collections.abc import Iterable
+from typing import Annotated
+from urllib.parse import urlsplit
+
+from fastapi import Depends, HTTPException, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+MAX_BODY_BYTES = 64 * 1024
+SUBPROTOCOL = "cram.v1"
+"""The WebSocket subprotocol the server selects when a client offers it."""
+BEARER_PREFIX = "bearer."
+LOOPBACK = ("127.0.0.1", "localhost", "[::1]")
+WILDCARD = ("0.0.0.0", "::", "[::]", "")
+
+bearer_scheme = HTTPBearer(
+    auto_error=False,
+    description="the token printed by `cram-teleop serve` (or set with --token / CRAM_TOKEN)",
+)
+
+
+def token_matches(presented: str | None, expected: str) -> bool:
+    """Constant-time comparison of a presented token with the expected one."""
+    if presented is None:
+        return False
+    return secrets.compare_digest(presented.encode(), expected.encode())
+
+
+def _unauthorized(detail: str, error: str | None = None) -> HTTPException:
+    challenge = "Bearer" if error is None else f'Bearer error="{error}"'
+    return HTTPException(status_code=401, detail=detail, headers={"WWW-Authenticate": challenge})
+
+
+async def require_token(
+    request: Request,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
+) -> None:
+    """Dependency: refuse the request (401) unless it carries the right bearer token."""
+    expected: str = request.app.state.cram.token
+    if credentials is None:
+        raise _unauthorized("missing bearer token: send 'Authorization: Bearer <token>'")
+    if not token_matches(credentials.credentials, expected):
+        raise _unauthorized("invalid bearer token", "invalid_token")
+
+
+def websocket_credentials(
+    query_token: str | None, subprotocols: Iterable[str], authorization: str | None
+) -> tuple[str | None, str | None]:
+    """The token a WebSocket handshake presents, and the subprotocol to answer with.
+
+    Returns:
+        (token or None, subprotocol to select or None). `cram.v1` is selected when offered;
+        otherwise the `bearer.<token>` one (a browser fails the handshake when it offered
+        subprotocols and the server selects none).
+    """
+    offered = list(subprotocols)
+    token = query_token
+    chosen = SUBPROTOCOL if SUBPROTOCOL in offered else None
+    for proto in offered:
+        if proto.startswith(BEARER_PREFIX):
+            token = token or proto[len(BEARER_PREFIX) :]
+            chosen = chosen or proto
+    if token is None and authorization:
+        scheme, _, value = authorization.partition(" ")
+        if scheme.lower() == "bearer" and value:
+            token = value.strip()
+    return token, chosen
+
+
+def _origin_of(url: str) -> str | None:
+    """`scheme://host:port` of a URL, lower case, default port made explicit."""
+    try:
+        parts = urlsplit(url.strip())
+        port = parts.port
+    except ValueError:
+        return None
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        return None
+    host = parts.hostname.lower()
+    if ":" in host:
+        host = f"[{host}]"
+    port = port or (443 if parts.scheme == "https" else 80)
+    return f"{parts.scheme}://{host}:{port}"
+
+
+class OriginPolicy:
+    """Which browser Origins may open the WebSocket.
+
+    Args:
+        host: the interface the API binds to.
+        api_port: its port.
+        viser_url: the scene's URL (its origin is allowed), or None.
+        extra: more allowed origins (`--allowed-origin`).
+    """
+
+    def __init__(
+        self, host: str, api_port: int, viser_url: str | None, extra: Iterable[str] = ()
+    ) -> None:
+        host = host.lower()
+        if ":" in host and not host.startswith("["):
+            host = f"[{host}]"
+        self.wildcard = host in WILDCARD
+        hosts = set(LOOPBACK) if host in LOOPBACK or self.wildcard else {host}
+        allowed = {f"{scheme}://{h}:{api_port}" for h in hosts for scheme in ("http", "https")}
+        if viser_url:
+            parsed = _origin_of(viser_url)
+            if parsed:
+                allowed.add(parsed)
+                scheme, rest = parsed.split("://")
+                h, _, port = rest.rpartition(":")
+                if h in LOOPBACK:
+                    allowed.update(f"{scheme}://{lh}:{port}" for lh in LOOPBACK)
+        for origin in extra:
+            parsed = _origin_of(origin)
+            if parsed:
+                allowed.add(parsed)
+        self.allowed = frozenset(allowed)
+
+    def allows(self, origin: str | None, host_header: str | None = None) -> bool:
+        """Whether a handshake with this `Origin` header may proceed (None: not a browser).
+
+        Bound to a wildcard address, the page's own origin is whatever host name the browser
+        used: then an Origin equal to the `Host` the request was sent to is allowed too.
+        """
+        if origin is None:
+            return True
+        parsed = _origin_of(origin)
+        if parsed is None:
+            return False
+        if parsed in self.allowed:
+            return True
+        if self.wildcard and host_header:
+            own = _origin_of(f"{parsed.split('://')[0]}://{host_header}")
+            return own == parsed
+        return False
+
+
+def _is_json(scope: Scope) -> bool:
+    for name, value in scope.get("headers", ()):
+        if name == b"content-type":
+            media = value.split(b";")[0].strip().lower()
+            return media == b"application/json" or media.endswith(b"+json")
+    return False
+
+
+class BodyGuardMiddleware:
+    """Answer 413 to an HTTP request body over `max_bytes`, before any parsing; 422 to a
+    JSON body that is not UTF-8 text.
+
+    Checks the Content-Length header, then reads the body (at most `max_bytes` + one chunk)
+    and replays it to the application.
+    """
+
+    def __init__(self, app: ASGIApp, max_bytes: int = MAX_BODY_BYTES) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def _reply(self, send: Send, status: int, detail: str | list, **extra: str) -> None:
+        body = json.dumps({"detail": detail, **extra}).encode()
+        await send(
+            {
+                "type": "http.response.start",
+                "status": status,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                    (b"connection", b"close"),
+                ],
+            }
+        )
+        await send({"type": "http.response.body", "body": body})
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        too_large = f"request body exceeds {self.max_bytes} bytes"
+        for name, value in scope.get("headers", ()):
+            if name == b"content-length":
+                try:
+                    length = int(value)
+                except ValueError:
+                    await self._reply(send, 400, "invalid Content-Length header")
+                    return
+                if length > self.max_bytes:
+                    await self._reply(send, 413, too_large)
+                    return
+        chunks: list[bytes] = []
+        total = 0
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":  # the client went away
+                return
+            chunk = message.get("body", b"")
+            total += len(chunk)
+            if total > self.max_bytes:
+                await self._reply(send, 413, too_large)
+                return
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        if body and _is_json(scope):
+            try:
+                body.decode("utf-8")
+            except UnicodeDecodeError as exc:
+                msg = f"malformed JSON: not UTF-8 text (byte {exc.start})"
+                issue = {"loc": ["body"], "msg": msg, "type": "json_invalid"}
+                await self._reply(send, 422, [issue], message=f"body: {msg}")
+                return
+        replayed = False
+
+        async def replay() -> Message:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)

@@ -1,0 +1,205 @@
+"""The API end to end: a real `cram-teleop serve --headless --with-drive-sim` on loopback.
+
+The server (controller and simulated drive as subprocesses, Zenoh between them) comes from
+the `cram_server` fixture of the `cram_teleop.testing` pytest plugin (entry point);
+requests go over real sockets with raw httpx and `websockets`, so nothing of the app is
+bypassed.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import httpx
+import numpy as np
+import pytest
+from websockets.exceptions import InvalidStatus
+from websockets.sync.client import connect
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture
+def server(cram_server):
+    """The shared server, enabled, at its start pose, lease free."""
+    cram_server.reset()
+    return cram_server
+
+
+@pytest.fixture
+def http(server):
+    with httpx.Client(
+        base_url=server.url + "/api/v1",
+        headers={"Authorization": f"Bearer {server.token}"},
+        timeout=15.0,
+    ) as client:
+        yield client
+
+
+def state(http) -> dict:
+    r = http.get("/state")
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def ws_uri(server, **query) -> str:
+    q = "&".join(f"{k}={v}" for k, v in {"rate": 50, **query}.items())
+    return f"ws://127.0.0.1:{server.api_port}/api/v1/stream?{q}"
+
+
+def test_health_is_public_and_sees_controller_and_drive(server):
+    r = httpx.get(server.url + "/api/v1/health", timeout=5)
+    assert r.status_code == 200
+    assert r.json()["controller"] is True and r.json()["drive_connected"] is True
+
+
+def test_missing_and_wrong_token_are_401(server):
+    missing = httpx.get(server.url + "/api/v1/state", timeout=5)
+    wrong = httpx.post(
+        server.url + "/api/v1/stop", headers={"Authorization": "Bearer nope-nope"}, timeout=5
+    )
+    assert missing.status_code == 401 and wrong.status_code == 401
+    assert missing.headers["www-authenticate"].startswith("Bearer")
+    assert wrong.headers["www-authenticate"].startswith("Bearer")
+
+
+@pytest.mark.parametrize("bad", ["NaN", "Infinity", "1e400"])
+def test_non_finite_target_is_422_naming_the_field(http, bad):
+    body = f'{{"position": [0.6, {bad}, 1.0], "wxyz": [1, 0, 0, 0]}}'
+    r = http.put("/target", content=body, headers={"Content-Type": "application/json"})
+    assert r.status_code == 422
+    assert r.json()["detail"][0]["loc"] == ["body", "position", 1]
+    assert "position.1" in r.json()["message"]
+
+
+def test_extra_field_is_422(http, server):
+    r = http.put("/target", json={**server.home, "frame": "base"})
+    assert r.status_code == 422
+    assert r.json()["detail"][0]["loc"] == ["body", "frame"]
+
+
+def test_oversized_bodies_are_413_by_length_and_by_stream(http):
+    big = b'{"pad": "' + b"x" * 70_000 + b'"}'
+    r = http.patch("/config", content=big, headers={"Content-Type": "application/json"})
+    assert r.status_code == 413
+
+    def chunks():
+        yield b'{"pad": "'
+        for _ in range(20):
+            yield b"x" * 4096
+        yield b'"}'
+
+    r = http.patch("/config", content=chunks(), headers={"Content-Type": "application/json"})
+    assert r.status_code == 413
+    assert "65536" in r.json()["detail"]
+
+
+def test_websocket_with_foreign_origin_is_refused(server):
+    with pytest.raises(InvalidStatus) as info:
+        connect(
+            ws_uri(server, token=server.token), origin="http://evil.example", open_timeout=5
+        ).close()
+    assert info.value.response.status_code == 403
+    own = f"http://127.0.0.1:{server.api_port}"
+    with connect(ws_uri(server, token=server.token), origin=own, open_timeout=5) as ws:
+        assert json.loads(ws.recv(timeout=5))["type"] == "hello"
+
+
+def test_websocket_without_token_is_refused(server):
+    with pytest.raises(InvalidStatus) as info:
+        connect(ws_uri(server), open_timeout=5).close()
+    assert info.value.response.status_code == 401
+
+
+def test_lease_conflict_is_409_naming_the_holder_and_stop_needs_no_lease(http, server):
+    alice = {"X-Client-Id": "alice"}
+    bob = {"X-Client-Id": "bob"}
+    assert http.post("/lease", headers=alice).status_code == 200
+    try:
+        r = http.put("/target", json=server.home, headers=bob)
+        assert r.status_code == 409
+        assert r.json()["holder"] == "alice" and "alice" in r.json()["detail"]
+        r = http.post("/stop", headers=bob)
+        assert r.status_code == 200 and r.json()["code"] == "ESTOP"
+        assert state(http)["code"] == "ESTOP"
+        assert http.post("/enable", headers=bob).status_code == 409
+        assert http.post("/enable", headers=alice).json()["enabled"] is True
+    finally:
+        http.delete("/lease", headers=alice)
+
+
+def test_wait_true_reaches_a_nearby_target_with_small_errors(http, server):
+    p = np.array(server.home["position"]) + np.array([0.02, -0.01, 0.01])
+    target = {"position": p.tolist(), "wxyz": server.home["wxyz"]}
+    r = http.put("/target", params={"wait": "true", "timeout": 5}, json=target)
+    assert r.status_code == 200, r.text
+    result = r.json()
+    assert result["reached"] is True and result["reason"] == "converged"
+    assert result["error_position"] <= 5e-4 and result["error_rotation"] <= 0.01
+    ee = np.array(state(http)["ee"]["position"])
+    assert np.linalg.norm(ee - p) <= 1e-3
+
+
+def test_unreachable_target_is_accepted_and_reported_unreachable_at_timeout(http, server):
+    target = {"position": [0.6, 0.6, 5.0], "wxyz": server.home["wxyz"]}  # 5 m up: out of reach
+    t0 = time.monotonic()
+    r = http.put("/target", params={"wait": "true", "timeout": 0.8}, json=target)
+    assert r.status_code == 200
+    result = r.json()
+    assert result["reached"] is False and result["reason"] == "timeout"
+    assert result["error_position"] > 1.0
+    assert 0.8 <= time.monotonic() - t0 < 3.0
+
+
+def q_when_still(http, since: float, within: float) -> tuple[np.ndarray, float]:
+    """Poll the commanded q until two samples 50 ms apart agree; (q, seconds after `since`)."""
+    prev = np.array(state(http)["q_command"])
+    while time.monotonic() - since < within:
+        time.sleep(0.05)
+        cur = np.array(state(http)["q_command"])
+        if np.abs(cur - prev).max() < 1e-6:
+            return cur, time.monotonic() - since
+        prev = cur
+    raise AssertionError(f"still moving {within} s after the last heartbeat")
+
+
+def test_stream_twist_moves_and_heartbeat_silence_stops_motion(http, server):
+    q0 = np.array(state(http)["q_command"])
+    uri = ws_uri(server, token=server.token, client_id="streamer")
+    with connect(uri, open_timeout=5, max_queue=None) as ws:  # unread states never block
+        assert json.loads(ws.recv(timeout=5))["type"] == "hello"
+        ws.send(json.dumps({"type": "twist", "linear": [0.0, 0.0, -0.05], "angular": [0, 0, 0]}))
+        for _ in range(8):  # 0.4 s of heartbeats: the server keeps the jog going
+            time.sleep(0.05)
+            ws.send(json.dumps({"type": "heartbeat"}))
+        last_heartbeat = time.monotonic()
+        moving = np.array(state(http)["q_command"])
+        _, stopped_after = q_when_still(http, last_heartbeat, within=2.0)
+        halted = []
+        while not halted:
+            msg = json.loads(ws.recv(timeout=2))
+            halted = [msg] if msg["type"] == "halted" else []
+    assert np.abs(moving - q0).max() > 1e-3  # it moved while heartbeats came
+    # the watchdog fires at 0.2 s; the rest is deceleration and this loaded test's sampling
+    assert stopped_after < 0.6
+    assert "heartbeat" in halted[0]["reason"]
+
+
+def test_config_patch_waits_for_the_new_version_and_validates(http):
+    before = state(http)["config_version"]
+    old = http.get("/config").json()["lambda_max"]
+    try:
+        r = http.patch("/config", json={"lambda_max": 0.031})
+        assert r.status_code == 200 and r.json()["lambda_max"] == 0.031
+        assert state(http)["config_version"] > before
+        r = http.patch("/config", json={"v_max": [9.0] * 12})
+        assert r.status_code == 422 and "v_max" in r.json()["detail"][0]["loc"]
+    finally:
+        http.patch("/config", json={"lambda_max": old})
+
+
+def test_malformed_json_is_422_with_a_message(http):
+    r = http.put("/target", content=b'{"position": [', headers={"Content-Type": "application/json"})
+    assert r.status_code == 422
+    assert "malformed JSON" in r.json()["message"]

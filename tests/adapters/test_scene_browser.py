@@ -1,0 +1,348 @@
+"""The viser scene in headless Chromium (Playwright), against the real controller and drive.
+
+What an operator does with a mouse: the page renders the robot, dragging the gizmo moves the
+end effector, STOP latches ESTOP, and a second browser cannot move the target while the
+first holds the control lease. Everything is checked through the controller's status.
+
+One browser process and one page serve the first three tests (a page load costs seconds of
+software WebGL); the lease test opens a second page in its own context.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import os
+import socket
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from PIL import Image
+from playwright.sync_api import sync_playwright
+
+from cram_teleop.adapters.scene import PRESETS, SceneServer, source_of
+from cram_teleop.adapters.scene.server import GIZMO_SCALE_M
+from cram_teleop.control.lease import ControlLease
+from cram_teleop.core.robot import load_robot
+from cram_teleop.core.transforms import wxyz_to_matrix
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-quic",
+]
+VIEWPORT = {"width": 800, "height": 540}
+PAGE_TIMEOUT_S = 30.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(pred, timeout: float, period: float = 0.02) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(period)
+    return bool(pred())
+
+
+@pytest.fixture(scope="module")
+def scene_live(scene_rig):
+    """A SceneServer on the real controller, with its own lease (1 s idle timeout)."""
+    lease = ControlLease(idle_timeout_s=1.0)
+    scene = SceneServer(scene_rig.client, lease, load_robot(), port=free_port())
+    scene.start()
+    yield SimpleNamespace(scene=scene, lease=lease, client=scene_rig.client, rig=scene_rig)
+    scene.stop()
+
+
+@pytest.fixture(scope="module")
+def scene_chromium():
+    if not os.path.exists(CHROMIUM):
+        pytest.fail(f"{CHROMIUM} is missing: install it (make chromium)")
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            yield browser
+        finally:
+            browser.close()
+
+
+def open_page(browser, scene: SceneServer):
+    """A new page (own context) on the scene; returns (context, page, its viser client id)."""
+    before = set(scene.client_ids())
+    context = browser.new_context(viewport=VIEWPORT)
+    page = context.new_page()
+    page.goto(scene.url, timeout=PAGE_TIMEOUT_S * 1000)
+    page.locator("canvas[data-engine]").wait_for(state="visible", timeout=PAGE_TIMEOUT_S * 1000)
+    assert wait_until(lambda: set(scene.client_ids()) - before, PAGE_TIMEOUT_S), "no client"
+    (cid,) = set(scene.client_ids()) - before
+    return context, page, cid
+
+
+@pytest.fixture(scope="module")
+def scene_page(scene_chromium, scene_live):
+    context, page, cid = open_page(scene_chromium, scene_live.scene)
+    yield page, cid
+    context.close()
+
+
+@pytest.fixture(autouse=True)
+def scene_reset(scene_live):
+    """Each test starts enabled, idle, with nobody holding the lease."""
+    live = scene_live
+    info = live.lease.info(time.monotonic())
+    if info is not None:
+        live.lease.release(info.holder, time.monotonic())
+    live.rig.enable()
+    yield
+    info = live.lease.info(time.monotonic())
+    if info is not None:
+        live.lease.release(info.holder, time.monotonic())
+
+
+# --- helpers ----------------------------------------------------------------------------------
+
+
+def aim_camera(scene: SceneServer, cid: int, look_at, offset=(0.0, -1.0, 0.15)):
+    """Point one browser's camera at `look_at` from `look_at + offset`; the reported camera."""
+    camera = scene.server.get_clients()[cid].camera
+    look_at = np.asarray(look_at, dtype=float)
+    position = look_at + np.asarray(offset)
+    camera.up_direction = (0.0, 0.0, 1.0)
+    camera.position = position
+    camera.look_at = look_at
+    # the browser echoes its camera back; wait for that report
+    assert wait_until(
+        lambda: (
+            np.allclose(camera.position, position, atol=1e-3)
+            and np.allclose(camera.look_at, look_at, atol=1e-3)
+        ),
+        10,
+    )
+    time.sleep(0.5)
+    return camera
+
+
+def project(camera, box: dict, point) -> np.ndarray:
+    """Page pixel (x, y) of a world point, for a camera (OpenCV: +z forward, fov vertical)
+    drawing into the canvas at `box` (CSS pixels; the drawing buffer may be smaller)."""
+    R = wxyz_to_matrix(camera.wxyz)
+    p = R.T @ (np.asarray(point, dtype=float) - np.asarray(camera.position))
+    f = 0.5 * box["height"] / np.tan(0.5 * camera.fov)
+    return np.array(
+        [
+            box["x"] + 0.5 * box["width"] + f * p[0] / p[2],
+            box["y"] + 0.5 * box["height"] + f * p[1] / p[2],
+        ]
+    )
+
+
+def drag_gizmo_arrow(page, scene: SceneServer, cid: int, pixels: float = 70.0) -> np.ndarray:
+    """Drag this browser's gizmo by an arrow, with the mouse; returns the world axis used."""
+    position, wxyz = scene.gizmo_pose(cid)
+    t0 = time.monotonic()
+    camera = aim_camera(scene, cid, position)
+    print("TIMING aim", time.monotonic() - t0)
+    R = wxyz_to_matrix(wxyz)
+    box = page.locator("canvas[data-engine]").bounding_box()
+    origin_px = project(camera, box, position)
+    best = None
+    for k in range(3):  # the gizmo arrow that looks longest on screen
+        tip = project(camera, box, position + R[:, k] * GIZMO_SCALE_M)
+        if best is None or np.linalg.norm(tip - origin_px) > np.linalg.norm(best[1] - origin_px):
+            best = (k, tip)
+    k, tip = best
+    direction = (tip - origin_px) / np.linalg.norm(tip - origin_px)
+    grab = origin_px + 0.55 * (tip - origin_px)
+    # few events: each one waits for the page, and a busy software-WebGL page is slow
+    page.mouse.move(*grab)
+    page.mouse.down()
+    for i in range(1, 4):
+        page.mouse.move(*(grab + direction * pixels * i / 3))
+    page.mouse.up()
+    print("TIMING mouse", time.monotonic() - t0)
+    return R[:, k]
+
+
+_GRAB_CANVAS = """() => {
+  const canvas = [...document.querySelectorAll("canvas")].find((c) => c.dataset.engine);
+  return canvas ? canvas.toDataURL("image/png") : null;
+}"""
+
+
+def canvas_image(page) -> np.ndarray:
+    """What the WebGL canvas last rendered (viser keeps the drawing buffer), as RGB (h, w, 3).
+
+    Read back in the page rather than with a Playwright screenshot, which waits for a
+    compositor frame and stalls when software WebGL shares two cores with other work.
+    """
+    url = page.evaluate(_GRAB_CANVAS)
+    assert url, "no three.js canvas in the page"
+    png = base64.b64decode(url.split(",", 1)[1])
+    rgba = np.asarray(Image.open(io.BytesIO(png)).convert("RGBA"), dtype=np.float64)
+    alpha = rgba[..., 3:] / 255.0  # the canvas is transparent where nothing is drawn
+    rgb = rgba[..., :3] * alpha + 255.0 * (1.0 - alpha)  # as the page shows it, on white
+    return rgb.round().astype(np.int16)
+
+
+def click(page, locator) -> None:
+    """A real mouse click at the element's centre (no wait for animation frames)."""
+    locator.wait_for(state="visible", timeout=10_000)
+    box = locator.bounding_box()
+    page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+
+
+# --- the tests ----------------------------------------------------------------------------------
+
+
+def arrived(s: dict) -> bool:
+    """At the target within 1 mm and 0.5° (the code may say NEAR_SINGULAR there)."""
+    ep, er = s.get("error_position"), s.get("error_rotation")
+    return s["target"] is not None and ep is not None and ep < 1e-3 and er < 0.0087
+
+
+def go_to(live, pose: dict, timeout: float = 25.0) -> dict:
+    """Send a target and wait until the arm is there (re-enabling if the drive dropped out)."""
+    client = live.client
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        live.rig.enable()
+        client.send_target(pose, "test")
+        st = client.wait_status(
+            lambda s: arrived(s) or not s["enabled"], max(0.1, deadline - time.monotonic())
+        )
+        if st is not None and arrived(st):
+            return st
+    raise AssertionError(f"did not converge on {pose}; last status {client.status}")
+
+
+def changed_fraction(a: np.ndarray, b: np.ndarray) -> float:
+    """Share of pixels that differ visibly (viser may lower the canvas resolution when
+    rendering is slow, so b is first resampled to a's size)."""
+    if b.shape != a.shape:
+        img = Image.fromarray(b.astype(np.uint8)).resize((a.shape[1], a.shape[0]))
+        b = np.asarray(img, dtype=np.int16)
+    return float((np.abs(a - b).max(axis=2) > 30).mean())
+
+
+def canvas_changes(page, reference: np.ndarray, timeout: float = 10.0) -> float:
+    """Poll the canvas until it differs visibly from `reference`; the changed fraction.
+
+    The scene renders on demand, and a frame of software WebGL can take a while."""
+    deadline = time.monotonic() + timeout
+    frac = 0.0
+    while time.monotonic() < deadline:
+        frac = changed_fraction(reference, canvas_image(page))
+        if frac > 0.002:
+            break
+        time.sleep(0.2)
+    return frac
+
+
+def test_the_page_loads_and_the_canvas_renders_the_robot_and_changes_when_it_moves(
+    scene_live, scene_page
+):
+    page, cid = scene_page
+    scene = scene_live.scene
+    aim_camera(scene, cid, (-0.3, 0.2, 0.9), offset=(1.6, -1.6, 0.6))
+    shown = canvas_image(page)
+    white = np.full_like(shown, 255)
+    assert changed_fraction(shown, white) > 0.02, "the canvas is blank"
+    # the robot is part of the picture: hiding the commanded layer changes it
+    scene._command_layer.set_visible(False)
+    try:
+        assert canvas_changes(page, shown) > 0.002, "the robot is not drawn"
+    finally:
+        scene._command_layer.set_visible(True)
+    assert wait_until(lambda: changed_fraction(shown, canvas_image(page)) < 0.002, 10)
+
+    go_to(scene_live, scene._presets["Side"])
+    assert canvas_changes(page, shown) > 0.005, "the picture did not change as the robot moved"
+
+
+def test_dragging_the_gizmo_with_the_mouse_moves_the_end_effector(scene_live, scene_page):
+    page, cid = scene_page
+    scene, client = scene_live.scene, scene_live.client
+    start = go_to(scene_live, client.status["ee"])  # hold where it is: a target to drag
+    ee0 = np.array(start["ee"]["position"])
+    target0 = np.array(start["target"]["position"])
+    # the gizmo sits on the target
+    assert wait_until(lambda: np.allclose(scene.gizmo_pose(cid)[0], target0, atol=1e-6), 5)
+
+    axis = drag_gizmo_arrow(page, scene, cid)
+
+    me = source_of(cid)
+    moved = client.wait_status(
+        lambda s: (
+            s["source"] == me
+            and s["target"] is not None
+            and (np.array(s["target"]["position"]) - ee0) @ axis > 0.03
+        ),
+        10,
+    )
+    assert moved is not None, f"the drag did not set a target: {client.status}"
+    target = np.array(moved["target"]["position"])
+    arrived = client.wait_status(
+        lambda s: np.linalg.norm(np.array(s["ee"]["position"]) - target) < 0.005, 15
+    )
+    assert arrived is not None, "the end effector did not follow the target"
+    assert (np.array(arrived["ee"]["position"]) - ee0) @ axis > 0.03
+
+
+def test_the_stop_button_latches_estop(scene_live, scene_page):
+    page, _ = scene_page
+    client = scene_live.client
+    click(page, page.get_by_role("button", name="STOP", exact=True))
+    st = client.wait_status(lambda s: s["code"] == "ESTOP" and s["stop_latched"], 5)
+    assert st is not None
+    time.sleep(0.3)
+    assert client.status["stop_latched"] and not client.status["enabled"]  # latched
+
+
+def test_a_second_browser_cannot_move_the_target_while_the_first_holds_the_lease(
+    scene_live, scene_page, scene_chromium
+):
+    page_a, cid_a = scene_page
+    scene, client, lease = scene_live.scene, scene_live.client, scene_live.lease
+    go_to(scene_live, client.status["ee"])
+    click(page_a, page_a.get_by_role("button", name="Take control", exact=True))
+    assert wait_until(lambda: lease.holder(time.monotonic()) == source_of(cid_a), 5)
+
+    t0 = time.monotonic()
+    context_b, page_b, cid_b = open_page(scene_chromium, scene)
+    print("TIMING open", time.monotonic() - t0)
+    try:
+        holder_text = f"held by {source_of(cid_a)}"
+        page_b.get_by_text(holder_text).first.wait_for(timeout=10_000)
+        print("TIMING text", time.monotonic() - t0)
+        before = client.status
+        target0 = np.array(before["target"]["position"])
+        assert wait_until(lambda: np.allclose(scene.gizmo_pose(cid_b)[0], target0, atol=1e-4), 5)
+
+        drag_gizmo_arrow(page_b, scene, cid_b)
+        print("TIMING drag", time.monotonic() - t0)
+
+        time.sleep(1.0)
+        after = client.status
+        assert after["source"] != source_of(cid_b)
+        np.testing.assert_allclose(after["target"]["position"], target0, atol=1e-9)
+        assert lease.holder(time.monotonic()) == source_of(cid_a)
+        # and b's gizmo is back on the target
+        assert wait_until(lambda: np.allclose(scene.gizmo_pose(cid_b)[0], target0, atol=1e-4), 3)
+    finally:
+        context_b.close()
+    assert set(PRESETS) >= {"Reach", "Side"}
