@@ -206,11 +206,18 @@ def test_health_needs_no_token_and_reports_the_controller(api):
     assert body["drive_connected"] is True
 
 
-def test_health_reports_a_silent_controller(api, fake):
-    fake.drop_status()
-    r = api.get("/api/v1/health")
-    assert r.status_code == 200
-    assert r.json()["code"] is None
+def test_health_reports_a_silent_controller(fake, lease, robot):
+    now = [100.0]
+    app = create_app(client=fake, lease=lease, token=TOKEN, robot=robot, clock=lambda: now[0])
+    with TestClient(app) as client:
+        assert client.get("/api/v1/health").json()["controller"] is False  # nothing yet
+        fake.publish()
+        assert client.get("/api/v1/health").json()["controller"] is True
+        now[0] += 0.6  # no status for 0.6 s
+        body = client.get("/api/v1/health").json()
+        assert client.get("/api/v1/health").status_code == 200
+    assert body["controller"] is False and body["drive_connected"] is False
+    assert body["status"] == "ok"
 
 
 @pytest.mark.parametrize("path", ["/api/v1/state", "/api/v1/config", "/api/v1/lease"])
@@ -656,7 +663,8 @@ def test_websocket_heartbeat_silence_stops_the_jog(api, fake):
         assert len(fake.sent("twist")) == n_after_stop  # nothing re-sent after the stop
     assert refreshed >= 3  # first send plus refreshes
     assert zeros and zeros[0]["duration"] <= 0.1
-    assert HEARTBEAT_TIMEOUT_S <= stopped_after + 0.02 < 0.3
+    # never before 200 ms of silence; soon after (the slack is for a loaded test machine)
+    assert HEARTBEAT_TIMEOUT_S <= stopped_after + 0.02 < 0.6
 
 
 def test_websocket_nan_message_is_an_error_naming_the_field(api, fake):

@@ -12,6 +12,7 @@ from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, 
 
 from cram_teleop.control.config import ControllerConfig
 from cram_teleop.control.controller import (
+    DRIVE_SETTLE_S,
     Controller,
     Event,
     EventKind,
@@ -34,7 +35,7 @@ DT = 0.002
 class Rig:
     """A controller plus an ideal drive that reports the last commanded position."""
 
-    def __init__(self, q0=HOME, **config):
+    def __init__(self, q0=HOME, settle=True, **config):
         self.config = ControllerConfig.from_robot(ROBOT, **config)
         self.ctrl = Controller(ROBOT, self.config, q0)
         self.t = 0.0
@@ -43,6 +44,9 @@ class Rig:
         self.drive_on = True
         self.commands = []
         self.statuses = []
+        if settle:  # the first connection enables after a steady state stream
+            while not self.tick()[1].enabled:
+                pass
 
     def tick(self, **inputs):
         self.t += self.ctrl.config.dt
@@ -68,12 +72,22 @@ def pose_of(q):
     return parse_pose(T[:3, 3], matrix_to_wxyz(T[:3, :3]))
 
 
-def test_waits_for_the_drive_then_enables_idle():
-    rig = Rig()
+def test_waits_for_a_steady_drive_then_enables_idle():
+    rig = Rig(settle=False)
     rig.drive_on = False
     _, st0 = rig.tick()
     assert st0.code is StatusCode.DRIVE_LOST and not st0.enabled
     rig.drive_on = True
+    settle_ticks = round(DRIVE_SETTLE_S / DT)
+    for _ in range(settle_ticks // 2):
+        _, st = rig.tick()
+        assert st.code is StatusCode.DRIVE_LOST and st.drive_connected  # settling
+    rig.drive_on = False  # a hiccup while settling restarts the wait
+    for _ in range(60):
+        rig.tick()
+    rig.drive_on = True
+    codes = [rig.tick()[1].code for _ in range(settle_ticks + 2)]
+    assert codes[settle_ticks - 2] is StatusCode.DRIVE_LOST
     cmd, st1 = rig.tick()
     assert st1.code is StatusCode.IDLE and st1.enabled and st1.drive_connected
     np.testing.assert_allclose(cmd.position, HOME)

@@ -35,6 +35,7 @@ from cram_teleop.core.robot import Robot
 from cram_teleop.core.transforms import matrix_to_wxyz
 
 INVALID_INPUT_HOLD_S = 0.25  # how long INVALID_INPUT stays the status after a rejection
+DRIVE_SETTLE_S = 0.3  # a first connection enables after this long of steady state messages
 AT_LIMIT_EPS = 1e-6  # [m or rad] closer than this to a limit counts as at it
 
 
@@ -184,6 +185,7 @@ class _State:
     measured: MeasuredState | None = None
     last_seq: int | None = None
     last_seq_change: float = -math.inf
+    fresh_since: float | None = None
     drive_alive: bool = True
     rejected: int = 0
     last_rejection: str = ""
@@ -267,10 +269,18 @@ class Controller:
                 s.last_seq_change = m.received_at
         fresh = s.drive_alive and (now - s.last_seq_change) <= self._config.drive_timeout_s
         if not fresh:
+            s.fresh_since = None
             if not s.drive_lost_latched:
                 s.drive_lost_latched = True
                 self._clear_motion()
-        elif s.drive_lost_latched and not s.ever_connected:
+            return
+        if s.fresh_since is None:
+            s.fresh_since = now
+        # The first connection enables only once the state stream has been steady for a
+        # moment: a drive (or a bus) that is still starting up must not enable and then
+        # immediately latch DRIVE_LOST on its first hiccup.
+        settled = now - s.fresh_since >= DRIVE_SETTLE_S
+        if s.drive_lost_latched and not s.ever_connected and settled:
             s.ever_connected = True
             self._sync_to_measured()
             if self.enable_on_connect:

@@ -126,8 +126,11 @@ def plot_fig6(trace: SessionTrace, path: str | Path, title: str | None = None) -
     ax = axes[2, 0]
     rev = np.flatnonzero(trace.is_revolute)
     q = trace.q_actual
-    for j in rev:
-        ax.plot(t, q[:, j], lw=0.9, label=f"θ{j + 1}")
+    import matplotlib
+
+    colours = matplotlib.colormaps["tab20"].colors
+    for k, j in enumerate(rev):  # 11 joints: distinct colours from tab20
+        ax.plot(t, q[:, j], lw=0.9, color=colours[(2 * k) % 20 + (2 * k) // 20], label=f"θ{j + 1}")
     lo, hi = float(np.min(trace.q_min[rev])), float(np.max(trace.q_max[rev]))
     ax.axhline(lo, color="k", ls="--", lw=1.0)
     ax.axhline(hi, color="k", ls="--", lw=1.0, label="limits")

@@ -31,7 +31,7 @@ import math
 import socket
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -240,6 +240,10 @@ class SceneServer:
         self._cache: dict[tuple[int, str], object] = {}
         self.frames = 0
         """Scene frames pushed so far (for tests and the benchmark)."""
+        self.gizmo_events: Counter[int] = Counter()
+        """Gizmo events (drag start, updates, end) received, per viser client id."""
+        self.ignored_updates: Counter[int] = Counter()
+        """Gizmo updates ignored because another client held the lease, per client id."""
         n = robot.n
         if n != len(STRAIGHT_Q):
             self._presets: dict[str, dict] = {}
@@ -647,6 +651,7 @@ class SceneServer:
     def _on_gizmo(self, cid: int, phase: str, position, wxyz) -> None:
         now = self._clock()
         source = source_of(cid)
+        self.gizmo_events[cid] += 1
         with self._lock:
             view = self._views.get(cid)
         if view is None:
@@ -684,6 +689,7 @@ class SceneServer:
         try:
             self._lease.check(source, now)
         except LeaseHeld as exc:
+            self.ignored_updates[cid] += 1
             with self._lock:
                 view.ignored += 1
                 first = view.ignored == 1
