@@ -102,7 +102,7 @@ def test_tracks_a_target_to_convergence_within_speed_limits():
     rig.tick(target=(target, rig.t, "test"))
     codes = []
     for _ in range(1500):
-        cmd, status = rig.tick()
+        _, status = rig.tick()
         codes.append(status.code)
     assert status.code is StatusCode.CONVERGED, status
     assert status.error_position < 5e-4

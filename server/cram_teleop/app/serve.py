@@ -80,7 +80,7 @@ def start_children(settings: ServeSettings) -> list[Supervised]:
     values = {k: getattr(settings, k) for k in _CONTROLLER_FIELDS}
     children = [Supervised("controller", cram_command("controller"), child_env(values))]
     if settings.with_drive_sim:
-        listen, connect = web_endpoints(settings)
+        _, connect = web_endpoints(settings)
         drive_values = {
             "robot_id": settings.robot_id,
             "zenoh_mode": settings.zenoh_mode,
