@@ -15,7 +15,6 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("cram_teleop.app.serve", "run the controller, the bus, the viser scene and the API"),
     "controller": ("cram_teleop.app.controller_proc", "run only the real-time controller process"),
     "drive-sim": ("cram_teleop.app.drive_sim", "run the simulated drive"),
-    "demo": ("cram_teleop.app.demo", "solve a few IK targets and print the figures"),
     "gen-urdf": ("cram_teleop.app.gen_urdf", "regenerate robot_description/cram/cram.urdf"),
     "router": ("cram_teleop.app.router", "run a Zenoh router with our config"),
     "replay": ("cram_teleop.app.replay", "replay a recorded session through the controller"),
@@ -31,10 +30,13 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The full parser; with `only`, import just that subcommand's arguments."""
-    parser = argparse.ArgumentParser(prog="cram-teleop", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="cram-teleop", description=__doc__.splitlines()[0], allow_abbrev=False
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (module, help_text) in SUBCOMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
+        # no abbreviations: `--rate` must not silently mean `--rate-hz` (a stable contract)
+        p = sub.add_parser(name, help=help_text, description=help_text, allow_abbrev=False)
         if only is None or only == name:
             importlib.import_module(module).add_arguments(p)
     return parser

@@ -39,6 +39,7 @@ from cram_teleop.core.transforms import matrix_to_wxyz
 ROBOT = load_robot()
 HOME = np.array([0.65, 0.51, -0.54, -0.3, 0.67, -0.84, 0.74, -0.89, 0.01, -0.54, -0.3, 0.34])
 SRC = Path(__file__).resolve().parents[2] / "server"
+TARGET_TICK = 180  # the controller enables after 0.3 s of steady drive state (tick ~151)
 
 
 def _strict_json(data: bytes):
@@ -76,7 +77,7 @@ def record_session(path: Path, ticks: int, *, events_at: dict | None = None, **r
     events_at = events_at or {}
     for k in range(1, ticks + 1):
         clock["t"] = k * config.dt
-        if k == 3:
+        if k == TARGET_TICK:
             loop.submit_target(target, "test")
         for ev in events_at.get(k, ()):
             loop.submit_event(ev)
@@ -148,20 +149,20 @@ def test_new_session_paths_do_not_collide(tmp_path):
 
 def test_a_recorded_session_reads_back_complete(tmp_path):
     path = tmp_path / "s.mcap"
-    recorder = record_session(path, 120)
-    assert recorder.written_ticks == 120 and recorder.dropped_ticks == 0
+    recorder = record_session(path, 240)
+    assert recorder.written_ticks == 240 and recorder.dropped_ticks == 0
     rec = read_recording(path)
     assert not rec.truncated
-    assert [t.tick for t in rec.ticks] == list(range(1, 121))
+    assert [t.tick for t in rec.ticks] == list(range(1, 241))
     assert rec.session["format"] == "cram-teleop-session"
     assert rec.session["q_initial"] == HOME.tolist()
     assert rec.session["robot"]["n"] == 12 and rec.session["robot"]["urdf_sha256"]
     assert rec.configs[0]["config"] == ControllerConfig.from_robot(ROBOT).to_json()
-    assert rec.stats["final"] and rec.stats["written_ticks"] == 120
+    assert rec.stats["final"] and rec.stats["written_ticks"] == 240
     last = rec.ticks[-1]
     assert last.status["mode"] == "TARGET" and last.status["measures"]["harmonic_isotropy"] > 0
     assert last.command["enabled"] and len(last.command["position"]) == 12
-    assert rec.ticks[2].inputs["target"]["source"] == "test"
+    assert rec.ticks[TARGET_TICK - 1].inputs["target"]["source"] == "test"
     assert rec.ticks[0].status["error_position"] is None  # NaN when not tracking -> null
 
 

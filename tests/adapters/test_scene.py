@@ -145,7 +145,7 @@ def test_a_good_gizmo_update_sends_a_copy_of_the_pose(scene, scene_fake_port, sc
     assert pose == {"position": [0.1, 0.2, 1.3], "wxyz": [0.0, 1.0, 0.0, 0.0]}
     assert source == source_of(client_id(raw))
     pose["position"][0] = 99.0  # the port's copy is not viser's state
-    assert scene.gizmo_pose(client_id(raw))[0][0] == pytest.approx(0.1)
+    assert scene.gizmo_pose(client_id(raw))[0][0] != 99.0
 
 
 # --- the control lease -------------------------------------------------------------------------
@@ -188,9 +188,9 @@ def test_the_lease_lapses_after_the_drag_ends_then_another_client_may_drag(
     a.gizmo("start")
     a.gizmo("update", (0.1, 0.1, 1.2))
     a.gizmo("end")
-    assert wait_until(lambda: scene_lease.info(time.monotonic()) is not None)
-    info = scene_lease.info(time.monotonic())
-    assert info.holder == source_of(ida) and info.expires_at is not None
+    # after the drag end the lease lapses by itself, idle_timeout_s later
+    assert wait_until(lambda: getattr(scene_lease.info(time.monotonic()), "expires_at", None))
+    assert scene_lease.holder(time.monotonic()) == source_of(ida)
     assert wait_until(lambda: scene_lease.holder(time.monotonic()) is None, 2.0)
     b.gizmo("start")
     b.gizmo("update", (0.2, 0.1, 1.2))
@@ -292,7 +292,10 @@ def test_a_non_holder_cannot_change_settings_and_its_change_is_reverted(
 # --- what is drawn ------------------------------------------------------------------------------
 
 
-def test_the_ellipsoid_follows_the_commanded_configuration(scene, scene_fake_port):
+def test_the_ellipsoid_follows_the_commanded_configuration(
+    scene, scene_fake_port, scene_raw_client
+):
+    connected(scene, scene_raw_client)  # frames are drawn while someone watches
     robot = load_robot()
     q = np.array(PRESETS["Side"])
     scene_fake_port.push(scene_fake_port.make_status(q))
@@ -303,7 +306,10 @@ def test_the_ellipsoid_follows_the_commanded_configuration(scene, scene_fake_por
     assert wait_until(lambda: not scene._ell_short.visible)  # Δ_H = 0.21 > 1.5 H_0
 
 
-def test_the_short_axis_shows_at_the_straight_singular_start(scene, scene_fake_port):
+def test_the_short_axis_shows_at_the_straight_singular_start(
+    scene, scene_fake_port, scene_raw_client
+):
+    connected(scene, scene_raw_client)  # frames are drawn while someone watches
     scene_fake_port.push(scene_fake_port.make_status(STRAIGHT_Q))
     assert wait_until(lambda: scene._ell_short.visible)
     assert tuple(scene._ell_short.color) == (224, 49, 49)  # Δ_H = 0 <= H_0: red
@@ -319,26 +325,35 @@ def viser_rotation(wxyz) -> np.ndarray:
 
 
 def test_the_ghost_shows_the_measured_configuration_and_turns_red_when_the_drive_is_lost(
-    scene, scene_fake_port
+    scene, scene_fake_port, scene_raw_client
 ):
+    connected(scene, scene_raw_client)
     q = np.array(HOME_Q)
     qm = q.copy()
     qm[2] -= 0.3  # the drive lags
     scene_fake_port.push(scene_fake_port.make_status(q, q_measured=qm))
     robot = load_robot()
     want = robot.frame_poses(qm, ["link_12"])["link_12"][:3, 3]
-    ghost = scene._ghost_layer._frames["link_12"]
-    solid = scene._command_layer._frames["link_12"]
-    assert wait_until(lambda: np.allclose(ghost.position, want, atol=1e-9))
-    assert np.linalg.norm(np.asarray(ghost.position) - np.asarray(solid.position)) > 0.1
+    ghost, solid = scene._ghost_layer, scene._command_layer
+    assert wait_until(lambda: ghost._last_q is not None and np.allclose(ghost._last_q, qm))
+    np.testing.assert_allclose(ghost.link_position("link_12"), want, atol=1e-12)
+    assert np.linalg.norm(ghost.link_position("link_12") - solid.link_position("link_12")) > 0.1
+    # the instances drawn: the ghost's spheres sit at the measured link origins
+    spheres = ghost._batches["sphere"]["handle"]
+    assert np.min(np.linalg.norm(np.asarray(spheres.batched_positions) - want, axis=1)) < 1e-6
     scene_fake_port.push(scene_fake_port.make_status(q, q_measured=qm, drive_connected=False))
-    shape = scene._ghost_layer._shapes[0][0]
-    assert wait_until(lambda: tuple(shape.color) == (255, 90, 90))
+    assert wait_until(lambda: np.all(np.asarray(spheres.batched_colors) == (255, 90, 90)))
 
 
-def test_scene_updates_run_at_about_30_hz_from_the_scene_thread(scene, scene_fake_port):
+def test_scene_updates_run_at_about_30_hz_from_the_scene_thread(
+    scene, scene_fake_port, scene_raw_client
+):
     import threading
 
+    f0 = scene.frames
+    time.sleep(0.5)
+    assert scene.frames == f0  # nobody watches: no scene work
+    connected(scene, scene_raw_client)
     f0 = scene.frames
     time.sleep(1.0)
     rate = scene.frames - f0

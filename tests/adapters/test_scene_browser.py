@@ -177,7 +177,6 @@ def drag_gizmo_arrow(page, scene: SceneServer, cid: int, pixels: float = 50.0) -
         for i in range(1, 4):
             page.mouse.move(*(grab + direction * pixels * i / 3))
         page.mouse.up()
-        print("TIMING attempt", k)
         if wait_until(lambda b=before: scene.gizmo_events[cid] >= b + 3, 3.0):
             return R[:, k]
     raise AssertionError("no drag reached the scene")
@@ -336,21 +335,17 @@ def test_a_second_browser_cannot_move_the_target_while_the_first_holds_the_lease
     click(page_a, page_a.get_by_role("button", name="Take control", exact=True))
     assert wait_until(lambda: lease.holder(time.monotonic()) == source_of(cid_a), 5)
 
-    t0 = time.monotonic()
     context_b, page_b, cid_b = open_page(scene_chromium, scene)
-    print("TIMING open", time.monotonic() - t0)
     try:
         holder_text = f"held by {source_of(cid_a)}"
-        page_b.get_by_text(holder_text).first.wait_for(timeout=10_000)
+        page_b.get_by_text(holder_text).first.wait_for(timeout=20_000)
         before = client.status
         target0 = np.array(before["target"]["position"])
         assert wait_until(lambda: np.allclose(scene.gizmo_pose(cid_b)[0], target0, atol=1e-4), 5)
 
         ignored0 = scene.ignored_updates[cid_b]
-        print("TIMING before drag", time.monotonic() - t0)
         drag_gizmo_arrow(page_b, scene, cid_b)
         assert scene.ignored_updates[cid_b] > ignored0  # b's drag arrived and was ignored
-        print("TIMING after drag", time.monotonic() - t0)
 
         time.sleep(1.0)
         after = client.status

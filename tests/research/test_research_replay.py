@@ -14,12 +14,15 @@ from cram_teleop.app.replay import replay_recording
 def test_replay_is_bit_exact(research_recording, capsys):
     path, trace = research_recording
     rec = read_recording(path)
-    assert len(rec.ticks) == len(trace) == 400
+    pre = trace.preroll_ticks
+    assert len(trace) == 400 and 100 < pre < 300  # waiting for a steady drive first
+    assert len(rec.ticks) == pre + 400
     # the recording holds what the simulation saw
-    q = np.array([t.command["position"] for t in rec.ticks])
+    q = np.array([t.command["position"] for t in rec.ticks[pre:]])
     assert q.tobytes() == trace.q_command.tobytes()
+    assert not rec.ticks[pre - 2].status["enabled"] and rec.ticks[pre - 1].status["enabled"]
     report = replay_recording(rec)
-    assert report.bit_exact and report.ticks == 400
+    assert report.bit_exact and report.ticks == pre + 400
     assert report.max_position_diff == 0.0 and report.max_velocity_diff == 0.0
     assert report.max_lambda_diff == 0.0 and report.code_mismatches == 0
     assert cli.main(["replay", str(path), "--json"]) == 0

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
+import sys
 import threading
 import time
 
@@ -28,6 +29,8 @@ from cram_teleop.control.loop import ControlLoop, try_realtime_priority
 from cram_teleop.core.robot import load_robot
 
 log = logging.getLogger("cram_teleop.controller")
+
+GIL_SWITCH_INTERVAL_S = 0.0002
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -57,6 +60,9 @@ def serve_controller(settings: ControllerSettings, stop: threading.Event, ready=
     """Run the controller until `stop` is set. Returns an exit code."""
     controller = build_controller(settings)
     n = controller.robot.n
+    # Other threads (Zenoh callbacks, the recorder's writer) hold the GIL for at most this
+    # long before the loop thread can take it back (CPython's default is 5 ms).
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     if settings.realtime:
         # Before the session opens, so that Zenoh's receive threads inherit the priority too:
         # a state message stuck behind web-side work would look like a lost drive.

@@ -103,7 +103,7 @@ class ControllerConfig:
             InvalidInput: unknown key or invalid value; the message names the field.
         """
         patch = dict(patch)
-        ik_patch = patch.pop("ik", None) or {}
+        ik_patch = dict(patch.pop("ik", None) or {})  # copies: the caller's dicts stay as they are
         for key in (
             "lambda_max",
             "threshold",

@@ -11,6 +11,10 @@ simulated drive, in simulated time.
 3. steps `DriveModel` (first-order lag servos with velocity and acceleration limits) by dt
    with the command, and submits its position as the measured state for the next tick.
 
+Before the scenario's t = 0 the drive streams until the controller has enabled (it waits for a
+steady state stream on a first connection); those pre-roll ticks are recorded but not in the
+trace.
+
 Simulated time runs as fast as the computer allows (for CRAM about 1.5-2x faster than real
 time on the 2-core development machine when it is otherwise idle: 30 000 ticks in 35-40 s of
 CPU); it is the same computation as in real time, only without the waiting. A
@@ -61,6 +65,9 @@ __all__ = [
     "wxyz_to_rotvec",
     "wxyz_to_rpy",
 ]
+
+MAX_PREROLL_S = 2.0
+"""Longest wait for the controller to enable on the simulated drive [s]."""
 
 CRAM_STRAIGHT = (0.65,) + (0.0,) * 11
 """The straight (singular) start pose of the paper's simulation [m, rad x 11]."""
@@ -134,6 +141,8 @@ class SessionTrace:
         ik_speed: largest revolute joint speed the unconstrained IK step (eq. 21) asked for
             (N,) [rad/s] before the controller's limits, NaN when not probed.
         q_min, q_max: joint limits (n,) [m, rad]; is_revolute: (n,) mask; dt: period [s].
+        steps: times of the target steps [s]; preroll_ticks: ticks run before t = 0 while
+            the controller waited for a steady drive (in a recording, not in the arrays).
     """
 
     name: str
@@ -159,6 +168,7 @@ class SessionTrace:
     actual_position: np.ndarray | None = None
     actual_wxyz: np.ndarray | None = None
     steps: tuple[float, ...] = field(default=())
+    preroll_ticks: int = 0
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -295,23 +305,46 @@ def run_session(
     actual = np.empty((n_ticks, robot.n))
     targets = scenario.targets
     next_target = 0
-    loop.submit_measured(drive.position, 0)
+    seq = 0
+
+    def tick(t: float):
+        nonlocal seq
+        clock.t = t
+        cmd, status = loop.step_once()
+        sample = drive.step(
+            dt,
+            cmd.position,
+            command_velocity=cmd.velocity,
+            enabled=cmd.enabled,
+            stop=cmd.stop_latched,
+        )
+        seq += 1
+        loop.submit_measured(sample.position, seq)
+        return status, sample
+
+    loop.submit_measured(drive.position, seq)
     try:
+        # Pre-roll: the controller enables once the drive's state stream has been steady for
+        # a moment; the scenario's clock starts on the first enabled tick.
+        preroll = 0
+        while True:
+            preroll += 1
+            status, _ = tick(preroll * dt)
+            if status.enabled:
+                break
+            if preroll * dt > MAX_PREROLL_S:
+                raise RuntimeError(f"the controller did not enable within {MAX_PREROLL_S} s")
+        q_start = np.array(status.q_command)
+        collect.commands.clear()
+        collect.statuses.clear()
+        t0 = preroll * dt
         for k in range(1, n_ticks + 1):
-            clock.t = k * dt
-            while next_target < len(targets) and targets[next_target].t <= clock.t + 1e-9:
+            while next_target < len(targets) and targets[next_target].t <= k * dt + 1e-9:
+                clock.t = t0 + k * dt
                 loop.submit_target(targets[next_target].target, "script")
                 next_target += 1
-            cmd, _ = loop.step_once()
-            sample = drive.step(
-                dt,
-                cmd.position,
-                command_velocity=cmd.velocity,
-                enabled=cmd.enabled,
-                stop=cmd.stop_latched,
-            )
+            _, sample = tick(t0 + k * dt)
             actual[k - 1] = sample.position
-            loop.submit_measured(sample.position, k)
             if progress is not None and k % progress_every == 0:
                 progress(progress_every)
     finally:
@@ -319,15 +352,16 @@ def run_session(
             recorder.close()
     if progress is not None and n_ticks % progress_every:
         progress(n_ticks % progress_every)
-    trace = _trace(robot, config, scenario, collect, actual, q0)
+    trace = _trace(robot, config, scenario, collect, actual, t0)
+    trace.preroll_ticks = preroll
     if probe_ik:
-        trace.ik_speed = _probe_ik(robot, config, trace, q0)
+        trace.ik_speed = _probe_ik(robot, config, trace, q_start)
     if actual_pose:
         trace.actual_position, trace.actual_wxyz = _fk_batch(robot, trace.q_actual)
     return trace
 
 
-def _trace(robot, config, scenario, collect: _Collector, actual, q0) -> SessionTrace:
+def _trace(robot, config, scenario, collect: _Collector, actual, t0: float) -> SessionTrace:
     st = collect.statuses
     n = len(st)
     nan3, nan4 = np.full(3, np.nan), np.full(4, np.nan)
@@ -338,7 +372,7 @@ def _trace(robot, config, scenario, collect: _Collector, actual, q0) -> SessionT
     limits = robot.limits
     return SessionTrace(
         name=scenario.name,
-        t=np.array([s.time for s in st]),
+        t=np.array([s.time for s in st]) - t0,
         q_command=np.array([c.position for c in collect.commands]).reshape(n, robot.n),
         q_actual=actual[:n],
         velocity_command=np.array([c.velocity for c in collect.commands]).reshape(n, robot.n),

@@ -18,14 +18,14 @@ import numpy as np
 import viser
 
 from cram_teleop.core.robot import Robot
-from cram_teleop.core.transforms import matrix_to_wxyz
+from cram_teleop.core.transforms import matrix_to_wxyz, wxyz_to_matrix
 from cram_teleop.errors import RobotModelError
 
 log = logging.getLogger(__name__)
 
 RGB = tuple[int, int, int]
 _DEFAULT_RGB: RGB = (180, 180, 185)
-_POSE_EPS = 1e-7  # [m or quaternion units] smaller changes are not sent
+_Q_EPS = 1e-7  # [m or rad] a configuration closer than this to the last drawn is not resent
 
 
 @dataclass(frozen=True)
@@ -133,8 +133,83 @@ def read_visuals(urdf_path: str | Path) -> dict[str, list[Visual]]:
     return out
 
 
+def _outward(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Wind every triangle of a convex mesh centred at the origin counter-clockwise outside."""
+    v = np.asarray(vertices, dtype=float)
+    f = np.asarray(faces, dtype=np.int64)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    inward = np.einsum("ij,ij->i", np.cross(b - a, c - a), a + b + c) < 0.0
+    f[inward] = f[inward][:, [0, 2, 1]]
+    return v, f
+
+
+def _box_mesh() -> tuple[np.ndarray, np.ndarray]:
+    """Unit cube centred at the origin (drawn with flat shading)."""
+    v = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    faces = [t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))]
+    return _outward(v, faces)
+
+
+def _cylinder_mesh(segments: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """Unit cylinder (radius 1, length 1) along z, centred; separate cap vertices."""
+    a = np.linspace(0.0, 2 * math.pi, segments, endpoint=False)
+    ring = np.stack([np.cos(a), np.sin(a)], axis=1)
+    verts, faces = [], []
+    for z in (-0.5, 0.5):  # side
+        verts.extend([(x, y, z) for x, y in ring])
+    for i in range(segments):
+        j = (i + 1) % segments
+        faces.extend([(i, j, segments + j), (i, segments + j, segments + i)])
+    for z in (-0.5, 0.5):  # caps
+        centre = len(verts)
+        verts.append((0.0, 0.0, z))
+        first = len(verts)
+        verts.extend([(x, y, z) for x, y in ring])
+        for i in range(segments):
+            j = (i + 1) % segments
+            faces.append((centre, first + i, first + j))
+    return _outward(verts, faces)
+
+
+def _sphere_mesh(rings: int = 10, segments: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Unit UV sphere."""
+    verts = []
+    for i in range(rings + 1):
+        theta = math.pi * i / rings
+        for j in range(segments):
+            phi = 2 * math.pi * j / segments
+            verts.append(
+                (math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi), math.cos(theta))
+            )
+    faces = []
+    for i in range(rings):
+        for j in range(segments):
+            a, b = i * segments + j, i * segments + (j + 1) % segments
+            c, d = a + segments, b + segments
+            if i > 0:
+                faces.append((a, c, b))
+            if i < rings - 1:
+                faces.append((b, c, d))
+    return _outward(verts, faces)
+
+
+_UNIT_MESHES = {"box": _box_mesh, "cylinder": _cylinder_mesh, "sphere": _sphere_mesh}
+
+
+def _scale_of(v: Visual) -> tuple[float, float, float]:
+    if v.kind == "box":
+        return (v.size[0], v.size[1], v.size[2])
+    if v.kind == "cylinder":
+        return (v.size[0], v.size[0], v.size[1])
+    return (v.size[0], v.size[0], v.size[0])
+
+
 class RobotLayer:
-    """One drawing of the robot (e.g. commanded solid, measured ghost), posed by `set_q`.
+    """One drawing of the robot (commanded solid, measured ghost), posed by `set_q`.
+
+    Every visual of one kind (box, cylinder, sphere) is an instance of one batched mesh, so a
+    new configuration costs two array updates per kind instead of a pose message per link.
 
     Args:
         scene: the server's scene API (shared by every client).
@@ -158,31 +233,45 @@ class RobotLayer:
         self._robot = robot
         self._links = [name for name in visuals if robot.model.existFrame(name)]
         self._root = scene.add_frame(root, show_axes=False)
-        self._frames: dict[str, viser.FrameHandle] = {}
-        self._shapes: list[tuple[object, RGB]] = []
         self._tint = tint
-        self._last: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        for link in self._links:
-            frame = scene.add_frame(f"{root}/{link}", show_axes=False)
-            self._frames[link] = frame
-            for i, v in enumerate(visuals[link]):
-                name = f"{root}/{link}/v{i}"
-                color = tint or v.rgb
-                common = dict(
-                    color=color,
-                    opacity=opacity,
-                    position=v.position,
-                    wxyz=v.wxyz,
-                    cast_shadow=False,
-                    receive_shadow=False,
-                )
-                if v.kind == "box":
-                    h = scene.add_box(name, dimensions=v.size, **common)  # type: ignore[arg-type]
-                elif v.kind == "cylinder":
-                    h = scene.add_cylinder(name, radius=v.size[0], height=v.size[1], **common)  # type: ignore[arg-type]
-                else:
-                    h = scene.add_icosphere(name, radius=v.size[0], subdivisions=2, **common)  # type: ignore[arg-type]
-                self._shapes.append((h, v.rgb))
+        self._last_q: np.ndarray | None = None
+        # per kind: link index of each instance, the instance's pose in its link, colours
+        self._batches: dict[str, dict] = {}
+        for kind in _UNIT_MESHES:
+            items = [
+                (i, v)
+                for i, link in enumerate(self._links)
+                for v in visuals[link]
+                if v.kind == kind
+            ]
+            if not items:
+                continue
+            T_link_visual = np.stack(
+                [pose_matrix(v.position, v.wxyz) for _, v in items]
+            )  # (k, 4, 4)
+            colors = np.array([v.rgb for _, v in items], dtype=np.uint8)
+            vertices, faces = _UNIT_MESHES[kind]()
+            k = len(items)
+            handle = scene.add_batched_meshes_simple(
+                f"{root}/{kind}",
+                vertices,
+                faces,
+                batched_wxyzs=np.tile([1.0, 0.0, 0.0, 0.0], (k, 1)),
+                batched_positions=np.zeros((k, 3)),
+                batched_scales=np.array([_scale_of(v) for _, v in items]),
+                batched_colors=colors if tint is None else np.tile(tint, (k, 1)),
+                lod="off",
+                opacity=opacity,
+                flat_shading=kind == "box",
+                cast_shadow=False,
+                receive_shadow=False,
+            )
+            self._batches[kind] = {
+                "handle": handle,
+                "link": np.array([i for i, _ in items]),
+                "T_link_visual": T_link_visual,
+                "colors": colors,
+            }
 
     @property
     def links(self) -> list[str]:
@@ -197,23 +286,70 @@ class RobotLayer:
         if tint == self._tint:
             return
         self._tint = tint
-        for handle, rgb in self._shapes:
-            handle.color = tint or rgb  # type: ignore[attr-defined]
+        for b in self._batches.values():
+            k = len(b["link"])
+            b["handle"].batched_colors = b["colors"] if tint is None else np.tile(tint, (k, 1))
+
+    def link_position(self, link: str) -> np.ndarray:
+        """Where the layer last drew a link's origin [m] (for tests)."""
+        if self._last_q is None:
+            raise ValueError("not drawn yet")
+        return self._robot.frame_poses(self._last_q, [link])[link][:3, 3]
 
     def set_q(self, q: np.ndarray) -> None:
-        """Pose every link for the joint vector q (n,); unchanged links send nothing."""
+        """Pose every element for the joint vector q (n,); an unchanged q sends nothing."""
+        q = np.asarray(q, dtype=float)
+        if self._last_q is not None and np.max(np.abs(self._last_q - q)) < _Q_EPS:
+            return
         poses = self._robot.frame_poses(q, self._links)
-        for link, T in poses.items():
-            p = T[:3, 3]
-            quat = matrix_to_wxyz(T[:3, :3])
-            last = self._last.get(link)
-            if (
-                last is not None
-                and np.max(np.abs(last[0] - p)) < _POSE_EPS
-                and np.max(np.abs(last[1] - quat)) < _POSE_EPS
-            ):
-                continue
-            frame = self._frames[link]
-            frame.position = p
-            frame.wxyz = quat
-            self._last[link] = (p.copy(), quat)
+        Ts_base_link = np.stack([poses[link] for link in self._links])  # (L, 4, 4)
+        for b in self._batches.values():
+            Ts = Ts_base_link[b["link"]] @ b["T_link_visual"]  # (k, 4, 4)
+            b["handle"].batched_positions = Ts[:, :3, 3]
+            b["handle"].batched_wxyzs = matrices_to_wxyz(Ts[:, :3, :3])
+        self._last_q = q.copy()
+
+
+def pose_matrix(position, wxyz) -> np.ndarray:
+    """(4, 4) transform of a position and a (w, x, y, z) quaternion."""
+    T = np.eye(4)
+    T[:3, :3] = wxyz_to_matrix(wxyz)
+    T[:3, 3] = position
+    return T
+
+
+def matrices_to_wxyz(Rs: np.ndarray) -> np.ndarray:
+    """Unit quaternions (k, 4) (w, x, y, z), w >= 0, of rotation matrices (k, 3, 3).
+
+    Shepperd's method, vectorised: each row uses the branch of its largest diagonal term
+    (or the trace), so no division is by a small number."""
+    m = np.asarray(Rs, dtype=float)
+    m00, m01, m02 = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
+    m10, m11, m12 = m[:, 1, 0], m[:, 1, 1], m[:, 1, 2]
+    m20, m21, m22 = m[:, 2, 0], m[:, 2, 1], m[:, 2, 2]
+    tr = m00 + m11 + m22
+    branch = np.argmax(np.stack([tr, m00, m11, m22], axis=1), axis=1)
+    q = np.empty((m.shape[0], 4))
+    for b, (diag, cols) in enumerate(
+        (
+            (1.0 + tr, lambda s: (s / 4, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s)),
+            (
+                1.0 + m00 - m11 - m22,
+                lambda s: ((m21 - m12) / s, s / 4, (m01 + m10) / s, (m02 + m20) / s),
+            ),
+            (
+                1.0 - m00 + m11 - m22,
+                lambda s: ((m02 - m20) / s, (m01 + m10) / s, s / 4, (m12 + m21) / s),
+            ),
+            (
+                1.0 - m00 - m11 + m22,
+                lambda s: ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, s / 4),
+            ),
+        )
+    ):
+        rows = branch == b
+        if rows.any():
+            s = 2.0 * np.sqrt(np.maximum(diag, 1e-300))
+            q[rows] = np.stack(cols(s), axis=1)[rows]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return np.where(q[:, :1] < 0.0, -q, q)

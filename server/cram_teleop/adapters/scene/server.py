@@ -229,6 +229,7 @@ class SceneServer:
         self._config: dict | None = None
         self._config_version_seen: int | None = None
         self._config_gen = 0
+        self._ik_cache: tuple[int, dict] | None = None
         self._config_gen_applied = -1
         self._config_recheck_at = math.inf
         self._fetching_config = False
@@ -899,6 +900,12 @@ class SceneServer:
         if now >= self._config_recheck_at:
             self._config_recheck_at = math.inf
             self._request_config()
+        with self._lock:
+            watched = bool(self._views)
+        if st is not None:
+            self._sample_charts(st, now)
+        if not watched:
+            return  # nobody looks: no scene work (a browser that connects gets the next frame)
         with server.atomic():
             if st is not None:
                 self._draw(st, now)
@@ -935,17 +942,23 @@ class SceneServer:
             "content",
             panel.joint_limits_html(q, lim.q_min, lim.q_max, self._robot.is_revolute),
         )
-        self._update_charts(st, q, now, cfg["threshold"])
+        self._push_charts(now)
 
     def _ik_config(self) -> dict:
+        """The IK settings the panel uses (threshold, λ_max, damping, W), parsed once per
+        configuration fetched."""
+        if self._ik_cache is not None and self._ik_cache[0] == self._config_gen:
+            return self._ik_cache[1]
         ik = (self._config or {}).get("ik") or {}
         default = IKParams()
-        return {
+        parsed = {
             "lambda_max": float(ik.get("lambda_max", default.lambda_max)),
             "threshold": float(ik.get("threshold", default.threshold)),
             "damping": str(ik.get("damping", default.damping.value)),
             "W": np.asarray(ik.get("W", default.W), dtype=float),
         }
+        self._ik_cache = (self._config_gen, parsed)
+        return parsed
 
     def _draw_ellipsoids(self, T: np.ndarray, J: np.ndarray) -> None:
         block = measures.jacobian_block(J, self._robot.is_revolute)
@@ -976,20 +989,25 @@ class SceneServer:
             r = np.maximum(t.radii * ELLIPSOID_DISPLAY_S, ELLIPSOID_MIN_RADIUS_M)
             self._set(self._task_ell, "scale", tuple(float(x) for x in r), eps=1e-4)
 
-    def _update_charts(self, st: dict, q: np.ndarray, now: float, h0: float) -> None:
-        if now >= self._next_sample:
-            self._next_sample = max(self._next_sample + 1.0 / CHART_SAMPLE_HZ, now - 1.0)
-            m = self._measures or {}
-            f = panel.finite_or
-            self._hist_measures.append(
-                now,
-                [f(m.get(k), 0.0) for k in ("harmonic_isotropy", "whim", "lci", "isotropy")] + [h0],
-            )
-            ee = st["ee"]["position"]
-            target = st.get("target")
-            desired = target["position"] if isinstance(target, dict) else ee
-            self._hist_pose.append(now, [*map(float, desired), *map(float, ee)])
-            self._hist_joints.append(now, np.where(self._robot.is_revolute, np.degrees(q), q * 1e3))
+    def _sample_charts(self, st: dict, now: float) -> None:
+        """Record one chart sample every 1 / CHART_SAMPLE_HZ (also while nobody watches)."""
+        if now < self._next_sample:
+            return
+        self._next_sample = max(self._next_sample + 1.0 / CHART_SAMPLE_HZ, now - 1.0)
+        q = np.asarray(st["q_command"], dtype=float)
+        m = self._measures or {}
+        f = panel.finite_or
+        h0 = self._ik_config()["threshold"]
+        self._hist_measures.append(
+            now, [f(m.get(k), 0.0) for k in ("harmonic_isotropy", "whim", "lci", "isotropy")] + [h0]
+        )
+        ee = st["ee"]["position"]
+        target = st.get("target")
+        desired = target["position"] if isinstance(target, dict) else ee
+        self._hist_pose.append(now, [*map(float, desired), *map(float, ee)])
+        self._hist_joints.append(now, np.where(self._robot.is_revolute, np.degrees(q), q * 1e3))
+
+    def _push_charts(self, now: float) -> None:
         if now >= self._next_push:
             self._next_push = now + 1.0 / CHART_PUSH_HZ
             for chart, hist in zip(
