@@ -19,9 +19,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
-import subprocess
-import sys
 import threading
 import time
 
@@ -29,21 +26,8 @@ import numpy as np
 
 from cram_teleop.adapters.bus import JointBus, open_session
 from cram_teleop.adapters.ctrl_bus import ControllerClient
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def spawn(*args: str, env=None) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "cram_teleop.cli", *args],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        env=env,
-    )
+from cram_teleop.testing import free_port, launch_chromium
+from cram_teleop.testing import spawn_cram as spawn
 
 
 def row(name: str, r: dict) -> None:
@@ -164,17 +148,7 @@ def start_load(api_port: int, viser_port: int, token: str, seconds: float):
 
     def browsers():
         with sync_playwright() as p:
-            b = p.chromium.launch(
-                executable_path="/usr/bin/chromium",
-                args=[
-                    "--no-sandbox",
-                    "--disable-gpu",
-                    "--disable-background-networking",
-                    "--disable-component-update",
-                    "--disable-sync",
-                    "--no-first-run",
-                ],
-            )
+            b = launch_chromium(p)
             pages = [b.new_page() for _ in range(3)]
             for page in pages:
                 page.goto(f"http://127.0.0.1:{viser_port}")

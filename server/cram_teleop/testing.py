@@ -49,6 +49,38 @@ DRIVE_LOST in the middle of an unrelated test. Pass `config={}` to keep the defa
 __all__ = ["CI_CONFIG", "WELL_CONDITIONED_Q", "CramServer", "ServerFailed", "free_port"]
 
 
+CHROMIUM = "/usr/bin/chromium"
+"""Debian's Chromium (installed by `make test`); Playwright's own download does not work here."""
+
+CHROMIUM_ARGS = (
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-quic",
+)
+"""Flags for headless Chromium on a closed network (no background connections, no GPU)."""
+
+
+def launch_chromium(playwright, **kwargs):
+    """`playwright.chromium.launch` on Debian's Chromium with `CHROMIUM_ARGS`."""
+    return playwright.chromium.launch(
+        executable_path=CHROMIUM, args=list(CHROMIUM_ARGS), headless=True, **kwargs
+    )
+
+
+def spawn_cram(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
+    """Start `cram-teleop <args>` with this interpreter, output discarded."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "cram_teleop.cli", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env,
+    )
+
+
 class ServerFailed(CramError):
     """The server did not start (or not in time); the message ends with its log."""
 

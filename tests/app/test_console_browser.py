@@ -13,18 +13,10 @@ import numpy as np
 import pytest
 from playwright.sync_api import expect, sync_playwright
 
+from cram_teleop.testing import launch_chromium
+
 pytestmark = pytest.mark.browser
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--disable-quic",
-]
 
 GAMEPAD_STUB = """
 window.__pad = { axes: [0, 0, 0, 0], buttons: new Array(17).fill(0) };
@@ -41,7 +33,7 @@ STOPPED_WITHIN_S = 0.3
 @pytest.fixture(scope="module")
 def browser():
     with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        b = launch_chromium(pw)
         try:
             yield b
         finally:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -21,22 +20,10 @@ import pytest
 from cram_teleop.adapters import wire
 from cram_teleop.adapters.bus import JointBus, open_session
 from cram_teleop.adapters.ctrl_bus import ControllerClient
+from cram_teleop.testing import free_port
+from cram_teleop.testing import spawn_cram as spawn
 
 N = 12
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def spawn(*args: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "cram_teleop.cli", *args],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
 
 
 def stop_all(*procs: subprocess.Popen | None) -> None:
