@@ -33,12 +33,12 @@ run: $(STAMP)
 	$(VENV)/bin/cram-teleop serve --with-drive-sim
 
 test: $(STAMP) $(CHROMIUM)
-	$(VENV)/bin/ruff check server tests bench examples
-	$(VENV)/bin/ruff format --check server tests bench examples
+	$(VENV)/bin/ruff check --no-cache server tests bench examples
+	$(VENV)/bin/ruff format --no-cache --check server tests bench examples
 	$(PY) -m pytest
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check server tests bench examples
+	$(VENV)/bin/ruff check --no-cache server tests bench examples
 
 format: $(STAMP)
 	$(VENV)/bin/ruff format server tests bench examples

@@ -14,7 +14,6 @@ import sys
 import time
 
 import pytest
-from conftest import start_topology
 from deploy_helpers import (
     COMPOSE,
     COMPOSE_SECURE,
@@ -34,6 +33,7 @@ from deploy_helpers import (
     wait_until,
 )
 
+from conftest import start_topology
 from cram_teleop.adapters.bus import BusError, open_session
 
 pytestmark = pytest.mark.slow

@@ -13,7 +13,6 @@ import time
 
 import numpy as np
 import pytest
-from conftest import start_topology
 from deploy_helpers import (
     COMPOSE,
     ENV_EXAMPLE,
@@ -30,6 +29,7 @@ from deploy_helpers import (
     wait_until,
 )
 
+from conftest import start_topology
 from cram_teleop.adapters.bus import open_session
 
 pytestmark = pytest.mark.slow
