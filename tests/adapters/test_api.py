@@ -58,9 +58,11 @@ class FakeController:
     def __init__(self, robot, reach: bool = True):
         self.config = ControllerConfig.from_robot(robot)
         controller = Controller(robot, self.config, Q0)
-        _, status = controller.tick(
-            0.0, TickInputs(measured=MeasuredState(Q0, 1, 0.0), drive_alive=True)
-        )
+        t, seq, status = 0.0, 0, None
+        while status is None or not status.enabled:  # the drive settles, then it enables
+            t, seq = t + self.config.dt, seq + 1
+            measured = MeasuredState(Q0, seq, t)
+            _, status = controller.tick(t, TickInputs(measured=measured, drive_alive=True))
         d = _safe(status.to_json())
         d["loop"] = {"rate_hz": 500.0, "period_error_p99_s": 1e-5, "overruns": 0}
         d["loop"]["rate_setpoint_hz"] = 500.0
