@@ -181,11 +181,14 @@ def test_every_message_is_strict_json_with_a_json_schema(tmp_path):
             assert _strict_json(schema.data)["type"] == "object"
         for channel in summary.channels.values():
             assert channel.message_encoding == "json"
-        n = 0
-        for _, _, message in reader.iter_messages():
+        counts: dict[str, int] = {}
+        for _, channel, message in reader.iter_messages():
             _strict_json(message.data)
-            n += 1
-    assert n == 2 * 30 + 2 + 1  # tick + status per tick, session, config, final stats
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    topics = rec_mod.TOPICS
+    assert counts[topics["tick"]] == 30 and counts[topics["status"]] == 30
+    assert counts[topics["session"]] == 1 and counts[topics["config"]] == 1
+    assert counts[topics["recorder"]] >= 1  # periodic writer statistics, then the final ones
 
 
 def test_a_config_change_is_recorded_and_replayed(tmp_path):

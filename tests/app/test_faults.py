@@ -236,18 +236,22 @@ def test_a_hung_subscriber_does_not_stretch_the_loop(rig):
     )
     try:
         assert sub.stdout.readline().strip() == "ready"
-        time.sleep(0.5)
+        # Baseline: the same machine, the subscriber alive. The loop statistics cover the
+        # last 2000 ticks (4 s at 500 Hz); wait for a window that is all "before".
+        time.sleep(4.2)
+        before = obs.client.status["loop"]
         os.kill(sub.pid, signal.SIGSTOP)  # hung: its socket fills up, nobody reads it
         t0 = time.monotonic()
-        time.sleep(3.0)  # the loop statistics cover the last 2000 ticks = 4 s at 500 Hz
-        st = obs.first_status_after(t0 + 2.9, lambda s: True)
+        time.sleep(4.2)
+        st = obs.first_status_after(t0 + 4.1, lambda s: True)
         assert st is not None
-        loop = st[1]["loop"]
-        assert loop["rate_hz"] == pytest.approx(500, rel=0.02)
-        assert loop["period_error_p99_s"] < 2e-3, loop
+        after = st[1]["loop"]
+        # The hung peer must not stretch ticks: the timing stays as it was before it hung.
+        assert after["rate_hz"] == pytest.approx(before["rate_hz"], rel=0.02), (before, after)
+        assert after["period_error_p99_s"] <= before["period_error_p99_s"] + 1e-3, (before, after)
         with obs.lock:
             recent = [c for t, c in obs.commands if t > t0 + 1.0]
-        assert len(recent) > 0.8 * 500 * 1.9  # commands kept flowing to the others
+        assert len(recent) > 0.8 * after["rate_hz"] * 3.0  # commands kept flowing to the others
     finally:
         os.kill(sub.pid, signal.SIGCONT)
         sub.kill()
