@@ -24,44 +24,19 @@ commands lost on the way (sequence gaps), the web process's CPU use and the scen
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import os
 import resource
 import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
 
 import numpy as np
 
 N = 12
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--disable-quic",
-]
 HOME_Q = (0.65, 0.0, 0.4, 0.0, 0.4, 0.0, 0.4, 0.0, 0.4, 0.0, 0.3, 0.0)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def spawn(*args: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "cram_teleop.cli", *args],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
 
 
 def stop(proc: subprocess.Popen) -> None:
@@ -98,7 +73,7 @@ def period_errors(items: list[tuple[int, int]], period_s: float) -> tuple[np.nda
     """|Δstamp - period| [s] of consecutive commands, and the number of sequence gaps."""
     errors, gaps = [], 0
     items = sorted(items)
-    for (s0, t0), (s1, t1) in zip(items, items[1:], strict=False):
+    for (s0, t0), (s1, t1) in itertools.pairwise(items):
         if s1 - s0 == 1:
             errors.append(abs((t1 - t0) * 1e-9 - period_s))
         elif s1 != s0:
@@ -194,13 +169,14 @@ def main(
     from cram_teleop.control.lease import ControlLease
     from cram_teleop.core.robot import load_robot
     from cram_teleop.core.transforms import matrix_to_wxyz
+    from cram_teleop.testing import free_port, launch_chromium, spawn_cram
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     args = ["controller", "--zenoh-listen", endpoint, "--rate-hz", str(rate_hz)]
     if not realtime:
         args.append("--no-realtime")
-    controller = spawn(*args)
-    drive = spawn("drive-sim", "--zenoh-connect", endpoint)
+    controller = spawn_cram(*args)
+    drive = spawn_cram("drive-sim", "--zenoh-connect", endpoint)
     results = []
     scene = None
     try:
@@ -229,7 +205,7 @@ def main(
                     from playwright.sync_api import sync_playwright
 
                     with sync_playwright() as p:
-                        chromium = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+                        chromium = launch_chromium(p)
                         try:
                             for _ in range(browsers):
                                 page = chromium.new_context(

@@ -13,9 +13,7 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -31,13 +29,7 @@ from websockets.sync.client import connect
 
 from cram_teleop.core.robot import load_robot
 from cram_teleop.core.transforms import matrix_to_wxyz
-
-
-def scene_free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
+from cram_teleop.testing import CI_CONFIG, free_port, spawn_cram
 
 # --- a fake controller port ------------------------------------------------------------------
 
@@ -291,14 +283,6 @@ def scene_raw_client():
 # --- the real controller and drive ---------------------------------------------------------------
 
 
-def _spawn(*args: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "cram_teleop.cli", *args],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-
-
 def _stop(proc: subprocess.Popen) -> None:
     if proc.poll() is not None:
         return
@@ -339,16 +323,16 @@ def scene_rig():
     from cram_teleop.adapters.bus import open_session
     from cram_teleop.adapters.ctrl_bus import ControllerClient
 
-    endpoint = f"tcp/127.0.0.1:{scene_free_port()}"
-    controller = _spawn("controller", "--zenoh-listen", endpoint, "--no-realtime")
-    drive = _spawn("drive-sim", "--zenoh-connect", endpoint)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    controller = spawn_cram("controller", "--zenoh-listen", endpoint, "--no-realtime")
+    drive = spawn_cram("drive-sim", "--zenoh-connect", endpoint)
     session = client = None
     try:
         session = open_session("peer", [], [endpoint])
         client = ControllerClient(session, "cram")
         if client.wait_status(lambda s: s["drive_connected"], 40) is None:
             raise RuntimeError("the controller or the drive did not come up")
-        client.configure({"drive_timeout_s": 0.5}, "test")
+        client.configure(dict(CI_CONFIG), "test")
         if client.wait_status(lambda s: s["config_version"] >= 1, 5) is None:
             raise RuntimeError("the controller did not take the test configuration")
         scene_enable(client, 20)

@@ -30,14 +30,9 @@ from cram_teleop.core import measures
 from cram_teleop.core.ellipsoid import velocity_ellipsoid
 from cram_teleop.core.robot import load_robot
 from cram_teleop.errors import CramError
+from cram_teleop.testing import free_port
 
 NAN = math.nan
-
-
-def scene_free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_until(pred, timeout: float = 3.0, period: float = 0.01) -> bool:
@@ -58,7 +53,7 @@ def scene_lease() -> ControlLease:
 def scene(scene_fake_port, scene_lease):
     port = scene_fake_port
     port.push(port.make_status(HOME_Q))
-    s = SceneServer(port, scene_lease, load_robot(), port=scene_free_port())
+    s = SceneServer(port, scene_lease, load_robot(), port=free_port())
     s.start()
     yield s
     s.stop()
@@ -414,7 +409,7 @@ def test_raw_client_bad_gizmo_updates_change_no_command_and_show_invalid_input(
 
     bus = JointBus(scene_rig.session, "cram", 12)
     bus.on_command(on_command)
-    s = SceneServer(client, ControlLease(), load_robot(), port=scene_free_port())
+    s = SceneServer(client, ControlLease(), load_robot(), port=free_port())
     s.start()
     try:
         (raw,) = connected(s, scene_raw_client)

@@ -13,7 +13,6 @@ from __future__ import annotations
 import base64
 import io
 import os
-import socket
 import time
 from types import SimpleNamespace
 
@@ -27,27 +26,12 @@ from cram_teleop.adapters.scene.server import GIZMO_SCALE_M
 from cram_teleop.control.lease import ControlLease
 from cram_teleop.core.robot import load_robot
 from cram_teleop.core.transforms import wxyz_to_matrix
+from cram_teleop.testing import CHROMIUM, free_port, launch_chromium
 
 pytestmark = pytest.mark.browser
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--disable-quic",
-]
-VIEWPORT = {"width": 800, "height": 540}
+VIEWPORT = {"width": 1000, "height": 560}
 PAGE_TIMEOUT_S = 30.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_until(pred, timeout: float, period: float = 0.02) -> bool:
@@ -74,7 +58,7 @@ def scene_chromium():
     if not os.path.exists(CHROMIUM):
         pytest.fail(f"{CHROMIUM} is missing: install it (make chromium)")
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        browser = launch_chromium(p)
         try:
             yield browser
         finally:
@@ -159,7 +143,8 @@ def drag_gizmo_arrow(page, scene: SceneServer, cid: int, pixels: float = 50.0) -
     the previous camera when the first press lands.
     """
     position, wxyz = scene.gizmo_pose(cid)
-    camera = aim_camera(scene, cid, position)
+    # look a little to the right of the gizmo: the panel floats over the canvas's right side
+    camera = aim_camera(scene, cid, position + np.array([0.3, 0.0, 0.0]))
     wait_canvas_settled(page)
     R = wxyz_to_matrix(wxyz)
     box = page.locator("canvas[data-engine]").bounding_box()
@@ -170,6 +155,8 @@ def drag_gizmo_arrow(page, scene: SceneServer, cid: int, pixels: float = 50.0) -
         tip = tips[k]
         direction = (tip - origin_px) / np.linalg.norm(tip - origin_px)
         grab = origin_px + 0.55 * (tip - origin_px)
+        if not (on_canvas(page, grab) and on_canvas(page, grab + direction * pixels)):
+            continue  # under the panel
         before = scene.gizmo_events[cid]
         # few events: each one waits for the page, and a busy software-WebGL page is slow
         page.mouse.move(*grab)
@@ -180,6 +167,14 @@ def drag_gizmo_arrow(page, scene: SceneServer, cid: int, pixels: float = 50.0) -
         if wait_until(lambda b=before: scene.gizmo_events[cid] >= b + 3, 3.0):
             return R[:, k]
     raise AssertionError("no drag reached the scene")
+
+
+def on_canvas(page, xy) -> bool:
+    """Whether the page point (x, y) hits the 3D canvas (not the panel over it)."""
+    return page.evaluate(
+        "([x, y]) => !!document.elementFromPoint(x, y)?.matches('canvas[data-engine]')",
+        [float(xy[0]), float(xy[1])],
+    )
 
 
 def wait_canvas_settled(page, timeout: float = 8.0) -> None:
@@ -275,19 +270,24 @@ def test_the_page_loads_and_the_canvas_renders_the_robot_and_changes_when_it_mov
     page, cid = scene_page
     scene = scene_live.scene
     aim_camera(scene, cid, (-0.3, 0.2, 0.9), offset=(1.6, -1.6, 0.6))
+    wait_canvas_settled(page)
     shown = canvas_image(page)
     white = np.full_like(shown, 255)
     assert changed_fraction(shown, white) > 0.02, "the canvas is blank"
-    # the robot is part of the picture: hiding the commanded layer changes it
+    # the robot is part of the picture: hiding the commanded layer changes it, and back
     scene._command_layer.set_visible(False)
     try:
         assert canvas_changes(page, shown) > 0.002, "the robot is not drawn"
+        wait_canvas_settled(page)
+        hidden = canvas_image(page)
     finally:
         scene._command_layer.set_visible(True)
-    assert wait_until(lambda: changed_fraction(shown, canvas_image(page)) < 0.002, 10)
+    assert canvas_changes(page, hidden) > 0.002, "the robot did not come back"
+    wait_canvas_settled(page)
+    before = canvas_image(page)
 
     go_to(scene_live, scene._presets["Side"])
-    assert canvas_changes(page, shown) > 0.005, "the picture did not change as the robot moved"
+    assert canvas_changes(page, before) > 0.005, "the picture did not change as the robot moved"
 
 
 def test_dragging_the_gizmo_with_the_mouse_moves_the_end_effector(scene_live, scene_page):
@@ -331,7 +331,6 @@ def test_a_second_browser_cannot_move_the_target_while_the_first_holds_the_lease
 ):
     page_a, cid_a = scene_page
     scene, client, lease = scene_live.scene, scene_live.client, scene_live.lease
-    go_to(scene_live, client.status["ee"])
     click(page_a, page_a.get_by_role("button", name="Take control", exact=True))
     assert wait_until(lambda: lease.holder(time.monotonic()) == source_of(cid_a), 5)
 
@@ -339,7 +338,8 @@ def test_a_second_browser_cannot_move_the_target_while_the_first_holds_the_lease
     try:
         holder_text = f"held by {source_of(cid_a)}"
         page_b.get_by_text(holder_text).first.wait_for(timeout=20_000)
-        before = client.status
+        # a target to protect (set after b's page load, which can starve the drive of CPU)
+        before = go_to(scene_live, client.status["ee"])
         target0 = np.array(before["target"]["position"])
         assert wait_until(lambda: np.allclose(scene.gizmo_pose(cid_b)[0], target0, atol=1e-4), 5)
 

@@ -137,7 +137,14 @@ def serve(settings: ServeSettings, token: str, ready: threading.Event | None = N
         if not settings.headless:
             from cram_teleop.adapters.scene import SceneServer
 
-            scene = SceneServer(client, lease, robot, host=settings.host, port=settings.viser_port)
+            scene = SceneServer(
+                client,
+                lease,
+                robot,
+                host=settings.host,
+                port=settings.viser_port,
+                urdf_path=settings.urdf,
+            )
             scene.start()
             viser_url = f"http://{settings.host}:{settings.viser_port}"
         app = create_app(

@@ -181,7 +181,7 @@ class _ClientView:
     settle_until: float = 0.0
     ignored: int = 0
     last_reject_report: float = -math.inf
-    extra: list = field(default_factory=list)  # its own GUI elements
+    own_gui: list = field(default_factory=list)  # its client-scoped GUI elements
 
 
 class SceneServer:
@@ -637,7 +637,11 @@ class SceneServer:
         with self._tab_control:
             you = client.gui.add_markdown(f"You are `{source_of(cid)}`.", order=-1.0)
         with self._lock:
-            self._views[cid] = _ClientView(client, gizmo, extra=[you])
+            self._views[cid] = _ClientView(client, gizmo, own_gui=[you])
+        if cid not in self.server.get_clients():  # gone while we built it
+            with self._lock:
+                self._views.pop(cid, None)
+            return
         log.info("scene: %s connected", source_of(cid))
 
     # --- inputs: the gizmo ----------------------------------------------------------------
