@@ -86,8 +86,11 @@ class Observer:
         return None
 
     def commands_after(self, t0: float) -> list[wire.JointCommand]:
+        """Commands the controller *sent* after monotonic time `t0` (by their own stamp, so
+        that a late delivery of an older command is not mistaken for a new one)."""
+        wall_t0_ns = time.time_ns() - int((time.monotonic() - t0) * 1e9)
         with self.lock:
-            return [c for t, c in self.commands if t >= t0]
+            return [c for _, c in self.commands if c.stamp_ns >= wall_t0_ns]
 
     def close(self) -> None:
         self.bus.close()
@@ -99,7 +102,7 @@ class Observer:
 def rig():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     own = f"tcp/127.0.0.1:{free_port()}"
-    controller = spawn("controller", "--zenoh-listen", endpoint, "--no-realtime")
+    controller = spawn("controller", "--zenoh-listen", endpoint)  # SCHED_FIFO, as deployed
     obs = Observer(endpoint, listen=own)
     drive = spawn("drive-sim", "--zenoh-connect", endpoint, "--zenoh-connect", own)
     state = {"controller": controller, "drive": drive, "endpoint": endpoint}
