@@ -186,7 +186,7 @@ class _State:
     last_seq: int | None = None
     last_seq_change: float = -math.inf
     fresh_since: float | None = None
-    drive_alive: bool = True
+    dead_at: float = -math.inf  # when the drive's liveliness token last vanished
     rejected: int = 0
     last_rejection: str = ""
     rejected_at: float = -math.inf
@@ -260,14 +260,17 @@ class Controller:
     def _handle_drive(self, now: float, inputs: TickInputs) -> None:
         s = self._s
         if inputs.drive_alive is not None:
-            s.drive_alive = inputs.drive_alive
+            # A vanished token makes the drive lost at once. Tokens are keyed by role, so a
+            # restarted drive's token and the old one's removal can arrive in either order:
+            # state messages received after the removal prove a live drive again.
+            s.dead_at = -math.inf if inputs.drive_alive else now
         m = inputs.measured
         if m is not None:
             s.measured = m
             if m.seq != s.last_seq:
                 s.last_seq = m.seq
                 s.last_seq_change = m.received_at
-        fresh = s.drive_alive and (now - s.last_seq_change) <= self._config.drive_timeout_s
+        fresh = self.drive_fresh(now)
         if not fresh:
             s.fresh_since = None
             if not s.drive_lost_latched:
@@ -287,8 +290,13 @@ class Controller:
                 s.drive_lost_latched = False
 
     def drive_fresh(self, now: float) -> bool:
+        """New state messages within the drive timeout, and none of them older than the last
+        liveliness loss."""
         s = self._s
-        return s.drive_alive and (now - s.last_seq_change) <= self._config.drive_timeout_s
+        return (
+            s.last_seq_change > s.dead_at
+            and (now - s.last_seq_change) <= self._config.drive_timeout_s
+        )
 
     def _handle_events(self, now: float, events: Sequence[Event]) -> None:
         s = self._s
