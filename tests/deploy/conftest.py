@@ -30,8 +30,8 @@ def certs(tmp_path_factory) -> Path:
     """The CA and the router/server/drive certificates, plus `intruder` (signed by the same
     CA, a CN the ACL does not know) and, in `other-ca/`, a `cram-server` certificate signed
     by another CA (an impostor)."""
-    if shutil.which("openssl") is None:
-        pytest.skip("openssl not installed")
+    if shutil.which("openssl") is None:  # Debian ships it; make-certs.sh needs it
+        pytest.fail("openssl is required by docker/zenoh/make-certs.sh and is not installed")
     out = tmp_path_factory.mktemp("certs")
     env = clean_env(CRAM_ROUTER_HOSTS="router,localhost,127.0.0.1")
     script = str(ZENOH_DIR / "make-certs.sh")

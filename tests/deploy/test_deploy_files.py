@@ -285,13 +285,15 @@ def test_router_check_accepts_both_router_configs(secure_configs):
     assert "mTLS" in done.stdout and "ACL on (default deny" in done.stdout
 
 
-def test_router_check_names_missing_certificates():
-    """As shipped, router-secure.json5 expects /etc/cram/certs (absent here)."""
-    done = router_check("--config", str(ZENOH_DIR / "router-secure.json5"))
-    if Path("/etc/cram/certs/ca.pem").is_file():
-        pytest.skip("/etc/cram/certs exists on this machine")
+def test_router_check_names_missing_certificates(tmp_path):
+    """The shipped router-secure.json5, pointed at a certificate folder that does not exist."""
+    missing = tmp_path / "no-certs"
+    text = (ZENOH_DIR / "router-secure.json5").read_text().replace("/etc/cram/certs", str(missing))
+    config = tmp_path / "router-secure.json5"
+    config.write_text(text)
+    done = router_check("--config", str(config))
     assert done.returncode == 2
-    assert "/etc/cram/certs/" in done.stderr and "not found" in done.stderr
+    assert str(missing) in done.stderr and "not found" in done.stderr
 
 
 def acl_allows(acl: dict, subject_cn: str, message: str, flow: str, key: str) -> bool:
