@@ -335,6 +335,7 @@ def test_a_second_browser_cannot_move_the_target_while_the_first_holds_the_lease
     assert wait_until(lambda: lease.holder(time.monotonic()) == source_of(cid_a), 5)
 
     context_b, page_b, cid_b = open_page(scene_chromium, scene)
+    seen: list[dict] = []  # every status from b's drag on (the listener only appends)
     try:
         holder_text = f"held by {source_of(cid_a)}"
         page_b.get_by_text(holder_text).first.wait_for(timeout=20_000)
@@ -344,16 +345,31 @@ def test_a_second_browser_cannot_move_the_target_while_the_first_holds_the_lease
         assert wait_until(lambda: np.allclose(scene.gizmo_pose(cid_b)[0], target0, atol=1e-4), 5)
 
         ignored0 = scene.ignored_updates[cid_b]
+        client.add_status_listener(seen.append)
         drag_gizmo_arrow(page_b, scene, cid_b)
         assert scene.ignored_updates[cid_b] > ignored0  # b's drag arrived and was ignored
 
         time.sleep(1.0)
-        after = client.status
-        assert after["source"] != source_of(cid_b)
-        np.testing.assert_allclose(after["target"]["position"], target0, atol=1e-9)
+        window = list(seen)
+        assert window, "no status arrived during the drag"
+        assert all(st["source"] != source_of(cid_b) for st in window)
+        # The target stays put. Under CI load the drive can be judged lost for a moment,
+        # which clears the target (by design, see docs/safety.md); such statuses say why.
+        for st in window:
+            if st["target"] is None:
+                assert st["code"] in ("DRIVE_LOST", "ESTOP"), st["code"]
+            else:
+                np.testing.assert_allclose(st["target"]["position"], target0, atol=1e-9)
         assert lease.holder(time.monotonic()) == source_of(cid_a)
-        # and b's gizmo is back on the target
-        assert wait_until(lambda: np.allclose(scene.gizmo_pose(cid_b)[0], target0, atol=1e-4), 3)
+
+        # and b's gizmo is back on the target (on the arm, if a drive dropout cleared it)
+        def gizmo_home() -> bool:
+            st = client.status
+            home = target0 if st["target"] is not None else st["ee"]["position"]
+            return np.allclose(scene.gizmo_pose(cid_b)[0], home, atol=1e-4)
+
+        assert wait_until(gizmo_home, 3)
     finally:
+        client.remove_status_listener(seen.append)
         context_b.close()
     assert set(PRESETS) >= {"Reach", "Side"}

@@ -17,6 +17,7 @@ uses DROP and never blocks.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -217,6 +218,11 @@ class ControllerClient:
     def add_status_listener(self, fn: Callable[[dict], None]) -> None:
         """Call `fn(status_dict)` on every status (in a Zenoh thread: hand over, do not block)."""
         self._listeners.append(fn)
+
+    def remove_status_listener(self, fn: Callable[[dict], None]) -> None:
+        """Stop calling `fn` (no-op if it was not added)."""
+        with contextlib.suppress(ValueError):
+            self._listeners.remove(fn)
 
     @property
     def status(self) -> dict | None:
