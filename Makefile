@@ -18,6 +18,14 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[test]'
 	touch $@
 
+# The compiled IK kernels (numba caches them beside the source): compile once, up front,
+# rather than in the first process that needs them.
+KERNELS := $(VENV)/.kernels-compiled
+$(KERNELS): $(STAMP) server/cram_teleop/core/_kernels.py
+	@echo "compiling the IK kernels (about 20 s, once)"
+	$(PY) -c "import cram_teleop.core._kernels"
+	touch $@
+
 $(BENCH_STAMP): $(STAMP)
 	$(PY) -m pip install -q -e '.[test,bench]'
 	touch $@
@@ -29,10 +37,10 @@ $(CHROMIUM):
 
 chromium: $(CHROMIUM)
 
-run: $(STAMP)
+run: $(STAMP) $(KERNELS)
 	$(VENV)/bin/cram-teleop serve --with-drive-sim
 
-test: $(STAMP) $(CHROMIUM)
+test: $(STAMP) $(KERNELS) $(CHROMIUM)
 	$(VENV)/bin/ruff check --no-cache server tests bench examples
 	$(VENV)/bin/ruff format --no-cache --check server tests bench examples
 	$(PY) -m pytest

@@ -1,8 +1,10 @@
 """IK step benchmark: one cram_teleop.ik_step on CRAM beside its parts and two peers.
 
-One step = FK + Jacobian + damping measure + damped solve + null space + limits. Peers in the
-same run: a bare numpy DLS step (FK + J + 6x6 solve, nothing else: the floor), and one pink
-step (FrameTask + ConfigurationLimit, daqp). Single-threaded BLAS. Prints median and p99 [us].
+One step = FK + Jacobian + damping measure + damped solve + null space + limits, computed by
+the compiled kernel. Peers in the same run: the same step in NumPy + Pinocchio (the test
+suite's reference implementation, which the kernel matches to 1e-12), a bare numpy DLS step
+(FK + J + 6x6 solve, nothing else), and one pink step (FrameTask + ConfigurationLimit, daqp).
+Single-threaded BLAS. Prints median and p99 [us].
 
     python bench/bench_ik.py [--n 20000]
 """
@@ -15,15 +17,20 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 
-from cram_teleop.core import measures
+from cram_teleop.core import _kernels, measures
 from cram_teleop.core.ik import IKParams, ik_step
 from cram_teleop.core.robot import load_robot
 from cram_teleop.core.transforms import pose_error
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "core"))
+import reference_ik
 
 
 def timeit(fn, n: int) -> np.ndarray:
@@ -44,6 +51,7 @@ def main(n: int = 20000) -> None:
     T_goal = robot.fk(q + 0.01)
     dt = 0.002
     tick = IKParams(max_linear_step=0.25 * dt, max_angular_step=1.0 * dt, alpha=0.5 * dt)
+    solver = IKParams()
     T, J = robot.kinematics(q)
     block = measures.jacobian_block(J, robot.is_revolute)
     I6 = np.eye(6)
@@ -53,14 +61,26 @@ def main(n: int = 20000) -> None:
         e = pose_error(T_goal, Tc)
         return Jc.T @ np.linalg.solve(Jc @ Jc.T + 1e-4 * I6, e)
 
+    c = robot.chain
+    T_out, J_out = np.empty((4, 4)), np.empty((6, 12))
+
+    def kernel_fk():
+        _kernels.chain_kinematics(
+            q, c.placements, c.axes, c.revolute, c.ee_joint, c.M_ee, T_out, J_out
+        )
+
     cases = {
         "ik_step (controller tick: dt, a_max, null space)": lambda: ik_step(
             robot, q, T_goal, tick, dt=dt, dq_prev=np.zeros(12)
         ),
-        "ik_step (solver: position box only)": lambda: ik_step(robot, q, T_goal, IKParams()),
+        "ik_step (solver: position box only)": lambda: ik_step(robot, q, T_goal, solver),
+        "  part: FK + Jacobian (kernel)": kernel_fk,
         "  part: FK + Jacobian (pinocchio)": lambda: robot.kinematics(q),
         "  part: pose error (log3)": lambda: pose_error(T_goal, T),
         "  part: Delta_H of the 3x11 block": lambda: measures.harmonic_isotropy(block),
+        "peer: the same tick step in NumPy (reference_ik)": lambda: reference_ik.ik_step(
+            robot, q, T_goal, tick, dt=dt, dq_prev=np.zeros(12)
+        ),
         "peer: bare numpy DLS step": bare_dls,
     }
     try:

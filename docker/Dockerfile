@@ -25,7 +25,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     OMP_NUM_THREADS=1 \
-    OPENBLAS_NUM_THREADS=1
+    OPENBLAS_NUM_THREADS=1 \
+    NUMBA_CACHE_DIR=/opt/numba-cache
 
 RUN useradd --uid "${UID}" --user-group --create-home --shell /usr/sbin/nologin cram \
     && install -d -o cram -g cram -m 0750 /data
@@ -34,8 +35,12 @@ WORKDIR /opt/cram-teleop
 COPY . .
 # A regular (not editable) install into the image's Python; the sources are then removed,
 # the robot description and web assets live on inside the installed package.
+# The IK kernels are compiled here, once, into NUMBA_CACHE_DIR (owned by the runtime user:
+# numba uses a cache directory only where it may write), so containers start without a compile.
 RUN pip install . \
     && cd / && rm -rf /opt/cram-teleop \
+    && python -c "import cram_teleop.core._kernels" \
+    && chown -R cram:cram /opt/numba-cache \
     && cram-teleop --help >/dev/null
 
 USER cram

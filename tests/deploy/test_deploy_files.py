@@ -214,6 +214,18 @@ def test_dockerfile_builds_the_app_as_a_non_root_user():
         assert src.split()[0] == ".", "the context is filtered by .dockerignore, not by COPY"
 
 
+def test_dockerfile_compiles_the_kernels_into_a_cache_the_runtime_user_owns():
+    df = Dockerfile.read()
+    env = " ".join(df.all("ENV"))
+    match = re.search(r"NUMBA_CACHE_DIR=(\S+)", env)
+    assert match, "numba needs a writable cache directory in the image"
+    cache = match.group(1)
+    run = " ".join(df.all("RUN"))
+    assert "import cram_teleop.core._kernels" in run  # compiled at build time
+    user = df.last("USER").split(":")[0]
+    assert re.search(rf"chown -R {user}(:\S+)? {re.escape(cache)}", run)
+
+
 @pytest.mark.parametrize(
     "path",
     [

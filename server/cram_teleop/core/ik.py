@@ -23,10 +23,9 @@ from enum import Enum
 from typing import NamedTuple
 
 import numpy as np
-from scipy.linalg import blas, lapack
 
-from cram_teleop.core import measures
-from cram_teleop.core.limits import JointLimits, step_bounds
+from cram_teleop.core import _kernels, measures
+from cram_teleop.core.limits import JointLimits
 from cram_teleop.core.robot import Robot
 from cram_teleop.core.transforms import pose_error
 from cram_teleop.errors import InvalidInput
@@ -163,40 +162,126 @@ class StepResult(NamedTuple):
     J_base: np.ndarray
 
 
+_DAMPING_CODE = {
+    DampingMeasure.HARMONIC: _kernels.DAMP_HARMONIC,
+    DampingMeasure.WHIM: _kernels.DAMP_WHIM,
+    DampingMeasure.LCI: _kernels.DAMP_LCI,
+    DampingMeasure.ISOTROPY: _kernels.DAMP_ISOTROPY,
+    DampingMeasure.CONSTANT: _kernels.DAMP_CONSTANT,
+    DampingMeasure.NONE: _kernels.DAMP_NONE,
+}
+_NULL_CODE = {
+    NullSpace.PAPER: _kernels.NULL_PAPER,
+    NullSpace.SMOOTH: _kernels.NULL_SMOOTH,
+    NullSpace.WHIM_ASCENT: _kernels.NULL_GIVEN,
+    NullSpace.NONE: _kernels.NULL_NONE,
+}
+_ROWS = {"translational": (0, 3), "rotational": (3, 6), "all": (0, 6)}
+_NOTHING = np.zeros(0)
+
+
+class _Packed(NamedTuple):
+    """IKParams as the kernel's arguments (built once per IKParams)."""
+
+    fparams: np.ndarray
+    damping: int
+    null_mode: int
+    row0: int
+    row1: int
+    W: np.ndarray
+
+
+def _packed(params: IKParams) -> _Packed:
+    packed = params.__dict__.get("_packed")
+    if packed is None:
+        fparams = np.zeros(7)
+        fparams[_kernels.P_LAMBDA_MAX] = params.lambda_max
+        fparams[_kernels.P_THRESHOLD] = params.threshold
+        fparams[_kernels.P_CONSTANT_LAMBDA] = params.constant_lambda
+        fparams[_kernels.P_ALPHA] = params.alpha
+        fparams[_kernels.P_DEAD_ZONE] = params.dead_zone
+        fparams[_kernels.P_MAX_LIN] = params.max_linear_step
+        fparams[_kernels.P_MAX_ANG] = params.max_angular_step
+        row0, row1 = _ROWS[params.rows]
+        packed = _Packed(
+            fparams,
+            _DAMPING_CODE[params.damping],
+            _NULL_CODE[params.null_space],
+            row0,
+            row1,
+            np.array(params.W, dtype=np.float64),  # writable C copy: one kernel specialisation
+        )
+        params.__dict__["_packed"] = packed  # frozen dataclass: a cache, not a field
+    return packed
+
+
+def _static_args(robot: Robot, limits: JointLimits, params: IKParams) -> tuple:
+    """(chain, limits, the kernel's fixed arguments, WHIM ascent?), cached on `params`.
+
+    The box comes from `limits`; H(q) is scaled by the robot's own limits (eq. 24), as in
+    `null_space_objective`, also when `limits` is a shrunk copy.
+    """
+    chain = robot.chain
+    p = _packed(params)
+    lim = limits.packed.copy()
+    lim[_kernels.L_CENTRE] = robot.limits.q_centre
+    lim[_kernels.L_SCALE] = robot.limits.angle_scale
+    iparams = np.zeros(5, dtype=np.int64)
+    iparams[_kernels.I_EE_JOINT] = chain.ee_joint
+    iparams[_kernels.I_DAMPING] = p.damping
+    iparams[_kernels.I_NULL_MODE] = p.null_mode
+    iparams[_kernels.I_ROW0] = p.row0
+    iparams[_kernels.I_ROW1] = p.row1
+    placements = np.concatenate([chain.placements, chain.M_ee[None]])
+    args = (
+        placements,
+        chain.axes,
+        chain.revolute,
+        lim,
+        p.fparams,
+        iparams,
+        chain.columns[params.cols],
+        p.W,
+    )
+    static = (chain, limits, args, p.null_mode == _kernels.NULL_GIVEN)
+    params.__dict__["_static"] = static  # one entry: the newest (robot, limits) it ran with
+    return static
+
+
 def damping_lambda(
     J_base: np.ndarray, is_revolute: np.ndarray, params: IKParams
 ) -> tuple[float, float]:
-    """(lambda, measure value) for the damping choice in `params` (eq. 9 / 20)."""
+    """(lambda, measure value) for the damping choice in `params` (eq. 9 / 20).
+
+    The value is nan for `CONSTANT` and `NONE`.
+    """
     kind = params.damping
     if kind is DampingMeasure.NONE:
         return 0.0, math.nan
     if kind is DampingMeasure.CONSTANT:
         return params.constant_lambda, math.nan
-    block = J_base[block_index(is_revolute, params.rows, params.cols)]
-    if kind is DampingMeasure.HARMONIC:
-        value = measures.harmonic_isotropy(block)
-    elif kind is DampingMeasure.WHIM:
-        value = measures.whim(block, params.W)
-    elif kind is DampingMeasure.LCI:
-        value = measures.lci(block)
-    else:
-        value = measures.isotropy(block)
-    value = float(value)
+    p = _packed(params)
+    cols = _block_columns(np.asarray(is_revolute, dtype=bool), params.cols).astype(np.int64)
+    J = np.ascontiguousarray(J_base, dtype=np.float64)
+    value = float(_kernels.block_measure(J, p.row0, p.row1, cols, p.damping, p.W))
     return float(measures.damping_factor(value, params.lambda_max, params.threshold)), value
 
 
 def null_space_objective(
-    robot: Robot, q: np.ndarray, J_base: np.ndarray, params: IKParams
+    robot: Robot, q: np.ndarray, J_base: np.ndarray | None, params: IKParams
 ) -> np.ndarray | None:
     """H(q) of eq. (21), or None when it is zero.
 
     Joint values are first scaled to s = (q - q_centre) / half_range * pi/2, which is q itself
-    for CRAM's +-90 deg revolute joints and eq. (24) for its prismatic base joint.
+    for CRAM's +-90 deg revolute joints and eq. (24) for its prismatic base joint. `J_base`
+    (the Jacobian at q) is needed only by `WHIM_ASCENT`; None computes it.
     """
     mode = params.null_space
     if mode is NullSpace.NONE or params.alpha == 0.0:
         return None
     if mode is NullSpace.WHIM_ASCENT:
+        if J_base is None:
+            J_base = robot.kinematics(q).J_base
         block_cols = _block_columns(robot.is_revolute, params.cols)
         block_rows = _block_rows(params.rows)
         dJ = robot.jacobian_derivative(q, J_base)
@@ -204,19 +289,11 @@ def null_space_objective(
         dblock = dJ[:, block_rows][:, :, block_cols]
         grad = measures.whim_gradient(block, params.W, dblock)
         return -np.asarray(grad, dtype=float)
-    lim = robot.limits
-    s = (q - lim.q_centre) * lim.angle_scale
-    if mode is NullSpace.PAPER:
-        j = int(np.argmax(np.abs(s)))
-        if abs(s[j]) <= params.dead_zone:
-            return None
-        H = np.zeros_like(q)
-        H[j] = s[j]  # sgn(s_j) max|s|, eq. (23)
-        return H
-    excess = np.abs(s) - params.dead_zone
-    if not np.any(excess > 0):
+    H = np.zeros(robot.n)
+    q = np.ascontiguousarray(q, dtype=np.float64)
+    if not _kernels.null_space(q, robot.limits.packed, params.dead_zone, _NULL_CODE[mode], H):
         return None
-    return np.sign(s) * np.maximum(excess, 0.0)
+    return H
 
 
 @functools.lru_cache(maxsize=64)
@@ -242,7 +319,7 @@ def block_index(is_revolute: np.ndarray, rows: str, cols: str) -> tuple[slice, s
 
 
 def _block_rows(rows: str) -> slice:
-    return {"translational": slice(0, 3), "rotational": slice(3, 6), "all": slice(0, 6)}[rows]
+    return slice(*_ROWS[rows])
 
 
 def _block_columns(is_revolute: np.ndarray, cols: str) -> np.ndarray:
@@ -253,39 +330,8 @@ def _block_columns(is_revolute: np.ndarray, cols: str) -> np.ndarray:
     return np.arange(is_revolute.shape[0])
 
 
-def _clamp_task_error(dx: np.ndarray, lin: float, ang: float, params: IKParams) -> np.ndarray:
-    if lin <= params.max_linear_step and ang <= params.max_angular_step:
-        return dx
-    dx = dx.copy()
-    if lin > params.max_linear_step:
-        dx[:3] *= params.max_linear_step / lin
-    if ang > params.max_angular_step:
-        dx[3:] *= params.max_angular_step / ang
-    return dx
-
-
-_EYE = {m: np.asfortranarray(np.eye(m)) for m in (1, 2, 3, 4, 5, 6)}
-
-
-def _damped_solve(J: np.ndarray, rhs: np.ndarray, lam: float) -> np.ndarray:
-    """y = (J J^T + lam I)^-1 rhs (Cholesky); least squares when the system is singular."""
-    m = J.shape[0]
-    eye = _EYE.get(m)
-    if eye is None:
-        eye = np.eye(m)
-    A = blas.dsyrk(1.0, J, beta=lam, c=eye)  # upper triangle of J J^T + lam I
-    _, y, info = lapack.dposv(A, rhs)
-    if info != 0:  # singular or not positive definite (undamped at a singularity)
-        A = J @ J.T + lam * np.eye(m)
-        y = np.linalg.lstsq(A, rhs, rcond=None)[0]
-    return y
-
-
-def _direction(J: np.ndarray, dx: np.ndarray, lam: float, alpha: float, H: np.ndarray | None):
-    """dq = J+ dx + alpha (J+ J - I) H with one solve."""
-    if H is None:
-        return J.T @ _damped_solve(J, dx, lam)
-    return J.T @ _damped_solve(J, dx + alpha * (J @ H), lam) - alpha * H
+MAX_SATURATION_ROUNDS = _kernels.MAX_SATURATION_ROUNDS
+"""Re-solve rounds when joints saturate; after the last one the rest is clipped."""
 
 
 def ik_step(
@@ -301,9 +347,13 @@ def ik_step(
 ) -> StepResult:
     """One damped-least-squares IK step toward a target pose (eq. 21).
 
+    Computed by one compiled kernel (`_kernels.ik_step`): FK and the Jacobian of the chain,
+    the pose error, the damping measure and lambda, H(q), the 6 x 6 Cholesky solve, the step
+    box and, where joints leave it, the re-solve with those joints fixed at its edge.
+
     Args:
-        robot: the robot (its Data workspace is used).
-        q: current joint vector (n,) [m, rad]; trusted.
+        robot: the robot.
+        q: current joint vector (n,) [m, rad], float64; trusted.
         T_base_target: target pose (4, 4) of the end effector in the base frame; trusted.
         params: step parameters.
         dt: tick period [s]: adds the velocity, acceleration and braking constraints.
@@ -316,48 +366,31 @@ def ik_step(
         The next configuration and what the step saw.
     """
     limits = robot.limits if limits is None else limits
-    T, J = robot.kinematics(q)
-    e = pose_error(T_base_target, T)
-    err_p = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
-    err_r = math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])
-    dx = _clamp_task_error(e, err_p, err_r, params)
-    lam, value = damping_lambda(J, robot.is_revolute, params)
-    H = null_space_objective(robot, q, J, params)
-    dq = _direction(J, dx, lam, params.alpha, H)
-
-    lo, hi = step_bounds(q, limits, dt, dq_prev) if bounds is None else bounds
-    saturated = 0
-    if (dq < lo).any() or (dq > hi).any():
-        dq, saturated = _saturate(J, dx, lam, params.alpha, H, dq, lo, hi)
-    return StepResult(q + dq, dq, lam, value, err_p, err_r, saturated, T, J)
-
-
-MAX_SATURATION_ROUNDS = 4
-
-
-def _saturate(J, dx, lam, alpha, H, dq, lo, hi):
-    """Fix joints that leave [lo, hi] at its edge and re-solve dx with the others.
-
-    Each round fixes the joints that the previous solution pushed out of the box; a few rounds
-    settle it (after the last one, the rest is clipped).
-    """
-    free = np.ones(dq.shape[0], dtype=bool)
-    fixed = np.zeros_like(dq)
-    out = (dq < lo) | (dq > hi)
-    for _ in range(MAX_SATURATION_ROUNDS):
-        fixed[out] = np.clip(dq[out], lo[out], hi[out])
-        free &= ~out
-        if not free.any():
-            break
-        rest = dx - J[:, ~free] @ fixed[~free]
-        sub = _direction(J[:, free], rest, lam, alpha, None if H is None else H[free])
-        dq = fixed.copy()
-        dq[free] = sub
-        out = free & ((dq < lo) | (dq > hi))
-        if not out.any():
-            break
-    dq = np.where(free, np.clip(dq, lo, hi), fixed)
-    return dq, int((~free).sum())
+    chain = robot.chain
+    static = params.__dict__.get("_static")
+    if static is None or static[0] is not chain or static[1] is not limits:
+        static = _static_args(robot, limits, params)
+    H = _NOTHING
+    if static[3] and params.alpha != 0.0:  # WHIM ascent: H from the exact dJ/dq, in NumPy
+        H = null_space_objective(robot, q, None, params)
+    lo, hi = (_NOTHING, _NOTHING) if bounds is None else bounds
+    n = robot.n
+    q_next, dq, T, J = np.empty(n), np.empty(n), np.empty((4, 4)), np.empty((6, n))
+    lam, value, err_p, err_r, saturated = _kernels.ik_step(
+        q,
+        T_base_target,
+        *static[2],
+        H,
+        -1.0 if dt is None else dt,
+        _NOTHING if dq_prev is None or dt is None else dq_prev,
+        lo,
+        hi,
+        q_next,
+        dq,
+        T,
+        J,
+    )
+    return StepResult(q_next, dq, lam, value, err_p, err_r, saturated, T, J)
 
 
 class SolveResult(NamedTuple):
@@ -423,17 +456,20 @@ def solve(
         rng: random generator for restart seeds (seeded with 0 when None: deterministic).
     """
     params = SOLVE_PARAMS if params is None else params
-    polish = params.with_changes(null_space=NullSpace.NONE)
+    polish = params.__dict__.get("_polish")
+    if polish is None:
+        polish = params.__dict__["_polish"] = params.with_changes(null_space=NullSpace.NONE)
     q = np.clip(robot.check_q(q0, "q0"), robot.limits.q_min, robot.limits.q_max)
     T_base_target = np.asarray(T_base_target, dtype=float)
     if T_base_target.shape != (4, 4) or not np.all(np.isfinite(T_base_target)):
         raise InvalidInput("T_base_target: expected a finite (4, 4) homogeneous transform")
-    rng = np.random.default_rng(0) if rng is None else rng
     record_h = params.damping is not DampingMeasure.HARMONIC
     total = 0
     best: SolveResult | None = None
     for restart in range(max_restarts + 1):
         if restart:
+            if rng is None:
+                rng = np.random.default_rng(0)
             q = robot.random_q(rng)
         lams: list[float] = []
         hs: list[float] = []

@@ -1,4 +1,4 @@
-"""Joint limits and the per-step box they put on a joint increment. Pure numpy, SI units."""
+"""Joint limits and the per-step box they put on a joint increment. SI units."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cram_teleop.core import _kernels
 from cram_teleop.errors import InvalidInput, RobotModelError
 
 
@@ -44,6 +45,13 @@ class JointLimits:
         """pi / range: maps a joint's range onto [-pi/2, pi/2] about its centre (eq. 24)."""
         return np.pi / (self.q_max - self.q_min)
 
+    @functools.cached_property
+    def packed(self) -> np.ndarray:
+        """(6, n) rows q_min, q_max, v_max, a_max, q_centre, angle_scale, for the kernels."""
+        return np.ascontiguousarray(
+            [self.q_min, self.q_max, self.v_max, self.a_max, self.q_centre, self.angle_scale]
+        )
+
     def shrunk(self, margin: np.ndarray | float) -> JointLimits:
         """Position limits moved inwards by `margin` [m or rad] on each side."""
         margin = np.broadcast_to(np.asarray(margin, dtype=float), self.q_min.shape)
@@ -80,42 +88,11 @@ def step_bounds(
         dt: step period [s]; None means no velocity/acceleration/braking constraint.
         dq_prev: previous increment (n,), for the acceleration constraint.
     """
-    lo = limits.q_min - q
-    hi = limits.q_max - q
-    if dt is None:
-        return lo, hi
-    vdt = limits.v_max * dt
-    adt2 = limits.a_max * dt * dt
-    # Braking: after the step at speed dq/dt, the stopping distance (dq/dt)^2 / (2 a) must fit
-    # in what remains: dq^2 / (2 a dt^2) <= d - dq  =>  dq <= adt2 (sqrt(1 + 2 d / adt2) - 1).
-    # It can only bind within v_max^2 / (2 a_max) + v_max dt of a limit: skip it elsewhere.
-    zone = vdt * vdt / (2.0 * adt2) + vdt
-    if (hi < zone).any() or (lo > -zone).any():
-        with np.errstate(invalid="ignore"):
-            brake_hi = adt2 * (np.sqrt(1.0 + 2.0 * np.maximum(hi, 0.0) / adt2) - 1.0)
-            brake_lo = -adt2 * (np.sqrt(1.0 + 2.0 * np.maximum(-lo, 0.0) / adt2) - 1.0)
-        hi = np.minimum(hi, brake_hi)
-        lo = np.maximum(lo, brake_lo)
-        # Outside the limits already: head back in, no faster than the velocity limit.
-        lo = np.where(lo > 0.0, np.minimum(lo, vdt), lo)
-        hi = np.where(hi < 0.0, np.maximum(hi, -vdt), hi)
-    lo, hi = _intersect(lo, hi, -vdt, vdt)
-    if dq_prev is not None:
-        lo, hi = _intersect(lo, hi, dq_prev - adt2, dq_prev + adt2)
+    n = q.shape[0]
+    lo = np.empty(n)
+    hi = np.empty(n)
+    has_prev = dq_prev is not None and dt is not None
+    _kernels.step_bounds(
+        q, limits.packed, -1.0 if dt is None else dt, dq_prev if has_prev else q, has_prev, lo, hi
+    )
     return lo, hi
-
-
-def _intersect(lo, hi, lo2, hi2):
-    """Intersect [lo, hi] with the lower-priority [lo2, hi2], joint by joint.
-
-    Where the two do not overlap, the result is the single point of [lo, hi] nearest to
-    [lo2, hi2], so the higher-priority constraint always holds.
-    """
-    new_lo = np.maximum(lo, lo2)
-    new_hi = np.minimum(hi, hi2)
-    empty = new_lo > new_hi
-    if empty.any():
-        nearest = np.where(hi2 < lo, lo, hi)  # [lo2, hi2] lies below, or above, [lo, hi]
-        new_lo = np.where(empty, nearest, new_lo)
-        new_hi = np.where(empty, nearest, new_hi)
-    return new_lo, new_hi

@@ -24,6 +24,8 @@ from typing import Literal, NamedTuple, get_args
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cram_teleop.core import _kernels
+
 __all__ = [
     "Cols",
     "Measures",
@@ -194,15 +196,11 @@ def harmonic_isotropy(J: ArrayLike) -> float | NDArray[np.float64]:
         ValueError: J is not finite or not at least 2-D.
     """
     J = np.asarray(J, dtype=_F64)
-    if J.ndim == 2 and J.shape[0] == 3:  # one block: Python floats beat numpy ufuncs on 3 x 3
-        (a00, a01, a02), (_, a11, a12), (_, _, a22) = J.dot(J.T).tolist()
-        s1 = a00 + a11 + a22
-        if not math.isfinite(s1):
+    if J.ndim == 2 and J.shape[0] == 3:  # one block: the same closed form, compiled
+        value = _kernels.harmonic_isotropy3(J)
+        if value != value:  # nan: J Jᵀ is not finite
             raise ValueError(_NON_FINITE_J)
-        if s1 == 0.0:
-            return 0.0
-        c2, det = _invariants3(1.0 / s1, a00, a01, a02, a11, a12, a22)
-        return 9.0 * det / c2 if det > _RANK_RTOL else 0.0
+        return value
     J = _as_jacobian(J)
     if J.shape[-2] != 3:
         return _spectral(J).harmonic_isotropy

@@ -16,7 +16,7 @@ from cram_teleop.core import description
 from cram_teleop.core.limits import JointLimits
 from cram_teleop.errors import FrameNotFound, InvalidInput, RobotModelError
 
-__all__ = ["JointLimits", "Kinematics", "Robot", "load_robot"]
+__all__ = ["Chain", "JointLimits", "Kinematics", "Robot", "load_robot"]
 
 _REVOLUTE = {"JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned"}
 _PRISMATIC = {"JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned"}
@@ -38,6 +38,53 @@ class Kinematics(NamedTuple):
     J_base: np.ndarray
 
 
+class Chain(NamedTuple):
+    """The serial chain as flat arrays, for the compiled kernels (`_kernels.chain_kinematics`).
+
+    Attributes:
+        placements: (n, 4, 4) placement of joint i in joint i-1's frame (the base for i = 0).
+        axes: (n, 3) unit axis of joint i in its own frame.
+        revolute: (n,) True for revolute joints.
+        ee_joint: index of the joint the end-effector frame hangs on (-1: the base).
+        M_ee: (4, 4) placement of the end-effector frame in that joint's frame.
+        columns: joint indices (int64) of the "revolute", "prismatic" and "all" columns.
+    """
+
+    placements: np.ndarray
+    axes: np.ndarray
+    revolute: np.ndarray
+    ee_joint: int
+    M_ee: np.ndarray
+    columns: dict[str, np.ndarray]
+
+
+def _chain(model: pin.Model, ee_frame_id: int, is_revolute: np.ndarray) -> Chain:
+    n = model.nq
+    data = model.createData()
+    q0 = pin.neutral(model)
+    pin.computeJointJacobians(model, data, q0)
+    axes = np.empty((n, 3))
+    for i in range(n):
+        S = pin.getJointJacobian(model, data, i + 1, pin.LOCAL)[:, i]  # motion subspace [v; w]
+        axes[i] = S[3:] if is_revolute[i] else S[:3]
+    frame = model.frames[ee_frame_id]
+    revolute = np.ascontiguousarray(is_revolute, dtype=np.bool_)
+    return Chain(
+        placements=np.ascontiguousarray(
+            [model.jointPlacements[i].homogeneous for i in range(1, n + 1)]
+        ),
+        axes=np.ascontiguousarray(axes),
+        revolute=revolute,
+        ee_joint=int(frame.parentJoint) - 1,
+        M_ee=np.ascontiguousarray(frame.placement.homogeneous),
+        columns={
+            "revolute": np.flatnonzero(revolute).astype(np.int64),
+            "prismatic": np.flatnonzero(~revolute).astype(np.int64),
+            "all": np.arange(n, dtype=np.int64),
+        },
+    )
+
+
 class Robot:
     """A serial manipulator: model, end-effector frame and joint limits.
 
@@ -51,6 +98,7 @@ class Robot:
         joint_names: names of the n joints, base to tip.
         is_revolute: bool mask (n,), True for revolute joints, False for prismatic.
         limits: joint position/velocity/acceleration limits.
+        chain: the chain as flat arrays for the compiled IK step.
     """
 
     def __init__(self, model: pin.Model, ee_frame: str, limits: JointLimits | None = None):
@@ -68,6 +116,7 @@ class Robot:
         mask = np.array([k in _REVOLUTE for k in kinds])
         mask.setflags(write=False)
         self.is_revolute = mask
+        self.chain = _chain(model, self.ee_frame_id, mask)
         if limits is None:
             v = np.array(model.velocityLimit, dtype=float)
             limits = JointLimits(
