@@ -34,6 +34,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from cram_teleop.app.supervisor import die_with_parent
 from cram_teleop.client import ApiError, Client
 from cram_teleop.errors import CramError
 
@@ -90,18 +91,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _die_with_parent() -> None:  # pragma: no cover (runs in the child before exec)
-    """Linux: SIGTERM the server when the test process dies, even without teardown (the
-    signal follows the thread that started it: start servers from the main thread)."""
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
 
 
 def _clean_env() -> dict[str, str]:
@@ -197,7 +186,7 @@ class CramServer:
                 stderr=subprocess.STDOUT,
                 env=_clean_env(),
                 start_new_session=True,  # its own process group: stop() ends the children too
-                preexec_fn=_die_with_parent if sys.platform == "linux" else None,
+                preexec_fn=die_with_parent if sys.platform == "linux" else None,
             )
             try:
                 self._wait_ready()

@@ -169,7 +169,10 @@ def serve(settings: ServeSettings, token: str, ready: threading.Event | None = N
         print(f"API docs:            http://{settings.host}:{settings.api_port}/docs", flush=True)
         if ready is not None:
             threading.Thread(target=_signal_ready, args=(server, ready), daemon=True).start()
-        server.run()
+        try:
+            server.run()
+        except KeyboardInterrupt:  # Ctrl-C: uvicorn has shut down (asyncio re-raises it)
+            log.info("interrupted: stopping")
         return 0
     finally:
         if scene is not None:

@@ -76,7 +76,7 @@ class Supervised:
 
     def _spawn(self) -> None:
         self._starts.append(time.monotonic())
-        self.proc = subprocess.Popen(self.argv, env=self.env, preexec_fn=_die_with_parent)
+        self.proc = subprocess.Popen(self.argv, env=self.env, preexec_fn=_child_setup)
         log.info("started %s (pid %d)", self.name, self.proc.pid)
 
     def _watch(self) -> None:
@@ -121,9 +121,21 @@ class Supervised:
             self._thread.join(timeout=1.0)
 
 
-def _die_with_parent() -> None:
+def _child_setup() -> None:  # pragma: no cover (runs in the child before exec)
+    """In the child, before exec: die with the parent, in a process group of its own.
+
+    Ctrl-C in a terminal signals the whole foreground process group; the children must not
+    exit on it by themselves (the supervisor would see an unexpected exit and restart them)
+    but be stopped by the parent, in order, with SIGTERM.
+    """
+    die_with_parent()
+    os.setpgrp()
+
+
+def die_with_parent() -> None:  # pragma: no cover (runs in the child before exec)
     """In the child, before exec: ask Linux to SIGTERM it when the parent dies, so that a
-    `serve` killed with SIGKILL leaves no controller or drive behind (no-op elsewhere)."""
+    `serve` killed with SIGKILL leaves no controller or drive behind (no-op elsewhere). The
+    signal follows the thread that started the child: start children from the main thread."""
     try:
         import ctypes
 
