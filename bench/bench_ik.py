@@ -76,7 +76,7 @@ def main(n: int = 20000) -> None:
         "ik_step (solver: position box only)": lambda: ik_step(robot, q, T_goal, solver),
         "  part: FK + Jacobian (kernel)": kernel_fk,
         "  part: FK + Jacobian (pinocchio)": lambda: robot.kinematics(q),
-        "  part: pose error (log3)": lambda: pose_error(T_goal, T),
+        "  for scale: pose error with pin.log3 in NumPy": lambda: pose_error(T_goal, T),
         "  part: Delta_H of the 3x11 block": lambda: measures.harmonic_isotropy(block),
         "peer: the same tick step in NumPy (reference_ik)": lambda: reference_ik.ik_step(
             robot, q, T_goal, tick, dt=dt, dq_prev=np.zeros(12)

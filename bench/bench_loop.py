@@ -74,8 +74,25 @@ class CommandWatch:
             self.armed = True
 
 
+BENT_Q = [0.65, 0.51, -0.54, -0.3, 0.67, -0.84, 0.74, -0.89, 0.01, -0.54, -0.3, 0.34]
+"""A well-conditioned pose: at the straight start the controller reports NEAR_SINGULAR, never
+CONVERGED, which the latency trials wait for."""
+
+
+def go_bent(client: ControllerClient) -> None:
+    from cram_teleop.core.robot import load_robot
+    from cram_teleop.core.transforms import matrix_to_wxyz
+
+    T = load_robot().fk(np.array(BENT_Q))
+    pose = {"position": T[:3, 3].tolist(), "wxyz": matrix_to_wxyz(T[:3, :3]).tolist()}
+    client.send_target(pose, "bench")
+    if client.wait_status(lambda s: s["code"] == "CONVERGED", 30) is None:
+        raise SystemExit(f"did not reach the bent pose: {client.status['code']}")
+
+
 def latency(client: ControllerClient, bus: JointBus, trials: int) -> dict:
     watch = CommandWatch(bus)
+    go_bent(client)
     st = client.status
     p0 = np.array(st["ee"]["position"])
     wxyz = st["ee"]["wxyz"]
