@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 import time
@@ -23,6 +22,7 @@ from cram_teleop.app.settings import (
     add_controller_arguments,
     settings_from_args,
 )
+from cram_teleop.app.signals import stop_on_signals
 from cram_teleop.control.config import ControllerConfig
 from cram_teleop.control.controller import Controller
 from cram_teleop.control.loop import ControlLoop, try_realtime_priority
@@ -123,9 +123,11 @@ def run(args: argparse.Namespace) -> int:
         format="%(asctime)s controller %(levelname)s %(name)s: %(message)s",
     )
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    restore = stop_on_signals(stop)
     started = time.monotonic()
-    code = serve_controller(settings, stop)
+    try:
+        code = serve_controller(settings, stop)
+    finally:
+        restore()
     log.info("controller stopped after %.1f s", time.monotonic() - started)
     return code

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 import time
@@ -36,6 +35,7 @@ from cram_teleop.app.settings import (
     add_zenoh_arguments,
     settings_from_args,
 )
+from cram_teleop.app.signals import stop_on_signals
 from cram_teleop.control.loop import Mailbox, try_realtime_priority
 from cram_teleop.core.drive_model import DriveModel
 from cram_teleop.errors import CramError
@@ -87,16 +87,6 @@ def _flags(model: DriveModel) -> int:
     if model.command_rejected:
         flags |= Flags.COMMAND_REJECTED
     return int(flags)
-
-
-def _install_stop_handlers(stop: threading.Event) -> dict:
-    """SIGINT/SIGTERM set `stop`; returns the previous handlers (none off the main thread)."""
-    previous = {}
-    if threading.current_thread() is not threading.main_thread():
-        return previous
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, lambda signum, frame: stop.set())
-    return previous
 
 
 def _loop(
@@ -196,7 +186,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
 
     stop = threading.Event()
-    previous = _install_stop_handlers(stop)
+    restore = stop_on_signals(stop)
     # Before the session opens, so Zenoh's threads inherit it: the simulated drive keeps its
     # rate on a busy machine (falls back with a warning where refused).
     try_realtime_priority()
@@ -236,8 +226,7 @@ def run(args: argparse.Namespace) -> int:
         log.error("%s", exc)
         return 1
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        restore()
     return 0
 
 

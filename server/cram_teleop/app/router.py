@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import ssl
 import sys
 import threading
@@ -33,6 +32,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from cram_teleop.app.settings import DEFAULT_ENDPOINT
+from cram_teleop.app.signals import stop_on_signals
 from cram_teleop.errors import CramError, InvalidInput
 
 __all__ = ["RouterPlan", "add_arguments", "plan_router", "run"]
@@ -253,14 +253,6 @@ def check_with_zenoh(plan: RouterPlan) -> None:
 # --- running -------------------------------------------------------------------------------
 
 
-def _install_stop_handlers(stop: threading.Event) -> dict:
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda signum, frame: stop.set())
-    return previous
-
-
 def serve_router(plan: RouterPlan, stop: threading.Event, ready=None) -> int:
     """Open the router of `plan` and keep it until `stop` is set.
 
@@ -308,7 +300,7 @@ def run(args: argparse.Namespace) -> int:
 
     zenoh.init_log_from_env_or("warn")  # RUST_LOG=info shows connections and ACL decisions
     stop = threading.Event()
-    previous = _install_stop_handlers(stop)
+    restore = stop_on_signals(stop)
     try:
         return serve_router(
             plan,
@@ -316,5 +308,4 @@ def run(args: argparse.Namespace) -> int:
             ready=lambda zid: print(f"zenoh router {zid}: {plan.describe()}", flush=True),
         )
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        restore()

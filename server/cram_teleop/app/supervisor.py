@@ -122,14 +122,16 @@ class Supervised:
 
 
 def _child_setup() -> None:  # pragma: no cover (runs in the child before exec)
-    """In the child, before exec: die with the parent, in a process group of its own.
+    """In the child, before exec: die with the parent, and ignore SIGINT.
 
     Ctrl-C in a terminal signals the whole foreground process group; the children must not
     exit on it by themselves (the supervisor would see an unexpected exit and restart them)
-    but be stopped by the parent, in order, with SIGTERM.
+    but be stopped by the parent, in order, with SIGTERM. They stay in the parent's process
+    group, so that whoever kills the group kills them too. The ignored SIGINT survives exec,
+    and `signals.stop_on_signals` leaves an inherited SIG_IGN alone.
     """
     die_with_parent()
-    os.setpgrp()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def die_with_parent() -> None:  # pragma: no cover (runs in the child before exec)
