@@ -257,6 +257,64 @@ def block_measure(J_base, row0, row1, cols, code, W):
     return m * m / (s1 * s_inv)
 
 
+@njit((_ro(2), _ro(2), nt.boolean), **_JIT)
+def spectral_measures(J, W, weighted):
+    """(mu, LCI, Delta, HMMI, Delta_H, Delta_W) of one block J (m, n), as measures._spectral
+    computes them for one block; all nan when J J^T is not finite. Delta_W uses W (m, m) when
+    `weighted`, else equals Delta_H."""
+    m, n = J.shape
+    A = np.empty((m, m))
+    finite = True
+    for a in range(m):
+        for b in range(a, m):
+            s = 0.0
+            for j in range(n):
+                s += J[a, j] * J[b, j]
+            A[a, b] = s
+            A[b, a] = s
+            finite &= math.isfinite(s)
+    if not finite:
+        return math.nan, math.nan, math.nan, math.nan, math.nan, math.nan
+    w, U = np.linalg.eigh(A)
+    s1 = 0.0
+    for i in range(m):
+        w[i] = max(w[i], 0.0)
+        s1 += w[i]
+    if not w[0] > RANK_RTOL * s1:
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    root = 1.0
+    root_m = 1.0
+    s_inv = 0.0
+    for i in range(m):
+        root *= w[i] ** 0.5
+        root_m *= w[i] ** (1.0 / m)
+        s_inv += 1.0 / w[i]
+    harmonic = m * m / (s1 * s_inv)
+    weighted_value = harmonic
+    if weighted:
+        trW = 0.0
+        for i in range(m):
+            trW += W[i, i]
+        t = 0.0
+        for j in range(m):
+            bj = 0.0
+            for r in range(m):
+                wu = 0.0
+                for c in range(m):
+                    wu += W[r, c] * U[c, j]
+                bj += wu * wu
+            t += bj / w[j]
+        weighted_value = trW * trW / (t * s1)
+    return (
+        root,
+        (w[0] / w[m - 1]) ** 0.5,
+        root_m * m / s1,
+        s_inv**-0.5,
+        harmonic,
+        weighted_value,
+    )
+
+
 # --- joint limits -----------------------------------------------------------------------------
 
 

@@ -50,6 +50,7 @@ Cols = Literal["revolute", "prismatic", "all"]
 _ROW_SLICES = {"translational": slice(0, 3), "rotational": slice(3, 6), "all": slice(0, 6)}
 _F64 = np.dtype(np.float64)
 _RANK_RTOL = 1e-14  # eigenvalues <= this * tr(A) count as zero (see the module docstring)
+_NO_WEIGHT = np.zeros((0, 0))
 _NON_FINITE_J = (
     "J must be finite: it has NaN or infinite entries, or entries so large that J Jᵀ overflows"
 )
@@ -399,40 +400,38 @@ def _eig(
 def _spectral(J: NDArray[np.float64], W: NDArray[np.float64] | None = None) -> Measures:
     """Every measure from the spectrum of A = J Jᵀ (and its eigenvectors U when W is given).
 
-    Below the numerical rank the spectrum is replaced by ones and the results are multiplied by
-    the full-rank mask, so no division can fail. Products are taken of ω^(1/2) and ω^(1/m), not
-    of ω, so that they cannot underflow for small J. The formulas are plain arithmetic and serve
-    Python floats (one block: faster than numpy ufuncs on m values) and arrays (a batch) alike.
+    One block (m, n) goes to the compiled `_kernels.spectral_measures`; a batch is computed
+    here with the same formulas. Below the numerical rank the spectrum is replaced by ones
+    and the results are multiplied by the full-rank mask, so no division can fail. Products
+    are taken of ω^(1/2) and ω^(1/m), not of ω, so that they cannot underflow for small J.
     """
+    if J.ndim == 2:
+        weighted = W is not None
+        values = _kernels.spectral_measures(J, W if weighted else _NO_WEIGHT, weighted)
+        if values[0] != values[0]:  # nan: J Jᵀ is not finite
+            raise ValueError(_NON_FINITE_J)
+        return Measures(*values)
     w, U = _eig(J, vectors=W is not None)
     m = w.shape[-1]
-    b = None
+    full = w[..., 0] > _RANK_RTOL * w.sum(axis=-1)
+    safe = np.where(full[..., None], w, 1.0)
+    lo, hi, s1 = safe[..., 0], safe[..., -1], safe.sum(axis=-1)
+    root, root_m = np.sqrt(safe).prod(axis=-1), (safe ** (1.0 / m)).prod(axis=-1)
+    s_inv = (1.0 / safe).sum(axis=-1)
+    harmonic = m * m / (s1 * s_inv) * full
+    whim = harmonic
     if W is not None:
         WU = W @ U
         b = np.einsum("...ij,...ij->...j", WU, WU)  # b_j = |W u_j|² = (Uᵀ W² U)_jj
-    if w.ndim == 1:
-        w = w.tolist()
-        full = w[0] > _RANK_RTOL * sum(w)
-        safe = w if full else [1.0] * m
-        lo, hi, s1 = safe[0], safe[-1], sum(safe)
-        root, root_m = math.prod(x**0.5 for x in safe), math.prod(x ** (1.0 / m) for x in safe)
-        s_inv = sum(1.0 / x for x in safe)
-        t = None if b is None else sum(bj / x for bj, x in zip(b.tolist(), safe, strict=True))
-    else:
-        full = w[..., 0] > _RANK_RTOL * w.sum(axis=-1)
-        safe = np.where(full[..., None], w, 1.0)
-        lo, hi, s1 = safe[..., 0], safe[..., -1], safe.sum(axis=-1)
-        root, root_m = np.sqrt(safe).prod(axis=-1), (safe ** (1.0 / m)).prod(axis=-1)
-        s_inv = (1.0 / safe).sum(axis=-1)
-        t = None if b is None else (b / safe).sum(axis=-1)  # tr(W² A⁻¹)
-    harmonic = m * m / (s1 * s_inv) * full
+        t = (b / safe).sum(axis=-1)  # tr(W² A⁻¹)
+        whim = float(np.trace(W)) ** 2 / (t * s1) * full
     return Measures(
         yoshikawa=root * full,
         lci=(lo / hi) ** 0.5 * full,
         isotropy=root_m * m / s1 * full,
         hmmi=s_inv**-0.5 * full,
         harmonic_isotropy=harmonic,
-        whim=harmonic if W is None else float(np.trace(W)) ** 2 / (t * s1) * full,
+        whim=whim,
     )
 
 
