@@ -335,29 +335,36 @@ def test_a_second_browser_cannot_move_the_target_while_the_first_holds_the_lease
     assert wait_until(lambda: lease.holder(time.monotonic()) == source_of(cid_a), 5)
 
     context_b, page_b, cid_b = open_page(scene_chromium, scene)
-    seen: list[dict] = []  # every status from b's drag on (the listener only appends)
+    seen: list[dict] = []  # every status from here on (the listener only appends)
+    client.add_status_listener(seen.append)
     try:
         holder_text = f"held by {source_of(cid_a)}"
         page_b.get_by_text(holder_text).first.wait_for(timeout=20_000)
         # a target to protect (set after b's page load, which can starve the drive of CPU)
         before = go_to(scene_live, client.status["ee"])
         target0 = np.array(before["target"]["position"])
-        assert wait_until(lambda: np.allclose(scene.gizmo_pose(cid_b)[0], target0, atol=1e-4), 5)
+        assert wait_until(lambda: np.allclose(scene.gizmo_pose(cid_b)[0], target0, atol=1e-4), 5), (
+            f"b's gizmo is not on the target: {scene.gizmo_pose(cid_b)[0]} vs {target0}"
+        )
 
         ignored0 = scene.ignored_updates[cid_b]
-        client.add_status_listener(seen.append)
         drag_gizmo_arrow(page_b, scene, cid_b)
-        assert scene.ignored_updates[cid_b] > ignored0  # b's drag arrived and was ignored
+        assert scene.ignored_updates[cid_b] > ignored0, "b's drag did not arrive"
 
         time.sleep(1.0)
-        window = list(seen)
+        window = [st for st in list(seen) if st["tick"] >= before["tick"]]
         assert window, "no status arrived during the drag"
         assert all(st["source"] != source_of(cid_b) for st in window)
         # The target stays put. Under CI load the drive can be judged lost for a moment,
-        # which clears the target (by design, see docs/safety.md); such statuses say why.
+        # which clears the target by design (docs/safety.md): a status without a target must
+        # come at or after a DRIVE_LOST or ESTOP one.
+        dropout = None
         for st in window:
+            if st["code"] in ("DRIVE_LOST", "ESTOP"):
+                dropout = dropout or st["code"]
             if st["target"] is None:
-                assert st["code"] in ("DRIVE_LOST", "ESTOP"), st["code"]
+                codes = sorted({w["code"] for w in window})
+                assert dropout, f"target cleared at tick {st['tick']} with no dropout: {codes}"
             else:
                 np.testing.assert_allclose(st["target"]["position"], target0, atol=1e-9)
         assert lease.holder(time.monotonic()) == source_of(cid_a)
