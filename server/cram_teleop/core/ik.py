@@ -209,7 +209,7 @@ def _packed(params: IKParams) -> _Packed:
             _NULL_CODE[params.null_space],
             row0,
             row1,
-            np.array(params.W, dtype=np.float64),  # writable C copy: one kernel specialisation
+            params.W,  # validated, read-only float64 (the kernels take read-only inputs)
         )
         params.__dict__["_packed"] = packed  # frozen dataclass: a cache, not a field
     return packed
