@@ -197,66 +197,6 @@ def harmonic_isotropy3(J):
     return 9.0 * det / (m00 + m11 + m22) if det > RANK_RTOL else 0.0
 
 
-@njit(**_JIT)
-def _block_gram(J_base, row0, row1, cols):
-    m = row1 - row0
-    A = np.zeros((m, m))
-    for a in range(m):
-        for b in range(a, m):
-            s = 0.0
-            for j in cols:
-                s += J_base[row0 + a, j] * J_base[row0 + b, j]
-            A[a, b] = s
-            A[b, a] = s
-    return A
-
-
-@njit((_ro(2), nt.int64, nt.int64, _ro(1, nt.int64), nt.int64, _ro(2)), **_JIT)
-def block_measure(J_base, row0, row1, cols, code, W):
-    """The damping measure `code` of the block J_base[row0:row1, cols] (as measures.py)."""
-    m = row1 - row0
-    if code == DAMP_HARMONIC and m == 3:
-        k = cols.shape[0]
-        B = np.empty((3, k))
-        for a in range(3):
-            for jj in range(k):
-                B[a, jj] = J_base[row0 + a, cols[jj]]
-        return harmonic_isotropy3(B)
-    A = _block_gram(J_base, row0, row1, cols)
-    w, U = np.linalg.eigh(A)
-    s1 = 0.0
-    for i in range(m):
-        w[i] = max(w[i], 0.0)
-        s1 += w[i]
-    if not w[0] > RANK_RTOL * s1:
-        return 0.0
-    if code == DAMP_LCI:
-        return math.sqrt(w[0] / w[m - 1])
-    if code == DAMP_ISOTROPY:
-        root_m = 1.0
-        for i in range(m):
-            root_m *= w[i] ** (1.0 / m)
-        return root_m * m / s1
-    if code == DAMP_WHIM:
-        trW = 0.0
-        for i in range(m):
-            trW += W[i, i]
-        t = 0.0
-        for j in range(m):
-            bj = 0.0
-            for r in range(m):
-                wu = 0.0
-                for c in range(m):
-                    wu += W[r, c] * U[c, j]
-                bj += wu * wu
-            t += bj / w[j]
-        return trW * trW / (t * s1)
-    s_inv = 0.0  # Delta_H for m != 3
-    for i in range(m):
-        s_inv += 1.0 / w[i]
-    return m * m / (s1 * s_inv)
-
-
 @njit((_ro(2), _ro(2), nt.boolean), **_JIT)
 def spectral_measures(J, W, weighted):
     """(mu, LCI, Delta, HMMI, Delta_H, Delta_W) of one block J (m, n), as measures._spectral
@@ -313,6 +253,27 @@ def spectral_measures(J, W, weighted):
         harmonic,
         weighted_value,
     )
+
+
+@njit((_ro(2), nt.int64, nt.int64, _ro(1, nt.int64), nt.int64, _ro(2)), **_JIT)
+def block_measure(J_base, row0, row1, cols, code, W):
+    """The damping measure `code` of the block J_base[row0:row1, cols] (as measures.py)."""
+    m = row1 - row0
+    k = cols.shape[0]
+    B = np.empty((m, k))
+    for a in range(m):
+        for jj in range(k):
+            B[a, jj] = J_base[row0 + a, cols[jj]]
+    if code == DAMP_HARMONIC and m == 3:
+        return harmonic_isotropy3(B)
+    values = spectral_measures(B, W, code == DAMP_WHIM)
+    if code == DAMP_LCI:
+        return values[1]
+    if code == DAMP_ISOTROPY:
+        return values[2]
+    if code == DAMP_WHIM:
+        return values[5]
+    return values[4]
 
 
 # --- joint limits -----------------------------------------------------------------------------
