@@ -19,6 +19,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from PIL import Image
+from playwright.sync_api import TimeoutError as PlaywrightTimeout
 from playwright.sync_api import sync_playwright
 
 from cram_teleop.adapters.scene import PRESETS, SceneServer, source_of
@@ -54,24 +55,41 @@ def scene_live(scene_rig):
 
 
 @pytest.fixture(scope="module")
-def scene_chromium():
+def scene_playwright():
     if not os.path.exists(CHROMIUM):
         pytest.fail(f"{CHROMIUM} is missing: install it (make chromium)")
     with sync_playwright() as p:
-        browser = launch_chromium(p)
-        try:
-            yield browser
-        finally:
-            browser.close()
+        yield p
+
+
+@pytest.fixture(scope="module")
+def scene_chromium(scene_playwright):
+    browser = launch_chromium(scene_playwright)
+    try:
+        yield browser
+    finally:
+        browser.close()
 
 
 def open_page(browser, scene: SceneServer):
-    """A new page (own context) on the scene; returns (context, page, its viser client id)."""
-    before = set(scene.client_ids())
+    """A new page (own context) on the scene; returns (context, page, its viser client id).
+
+    If the WebGL canvas does not come up in time (seen rarely on the 2-core CI machine, while
+    another page renders in software), the page is loaded once more before giving up.
+    """
     context = browser.new_context(viewport=VIEWPORT)
     page = context.new_page()
-    page.goto(scene.url, timeout=PAGE_TIMEOUT_S * 1000)
-    page.locator("canvas[data-engine]").wait_for(state="visible", timeout=PAGE_TIMEOUT_S * 1000)
+    for attempt in (1, 2):
+        before = set(scene.client_ids())
+        page.goto(scene.url, timeout=PAGE_TIMEOUT_S * 1000)
+        try:
+            page.locator("canvas[data-engine]").wait_for(
+                state="visible", timeout=PAGE_TIMEOUT_S * 1000
+            )
+            break
+        except PlaywrightTimeout:
+            if attempt == 2:
+                raise
     assert wait_until(lambda: set(scene.client_ids()) - before, PAGE_TIMEOUT_S), "no client"
     (cid,) = set(scene.client_ids()) - before
     return context, page, cid
@@ -327,14 +345,17 @@ def test_the_stop_button_latches_estop(scene_live, scene_page):
 
 
 def test_a_second_browser_cannot_move_the_target_while_the_first_holds_the_lease(
-    scene_live, scene_page, scene_chromium
+    scene_live, scene_page, scene_playwright
 ):
     page_a, cid_a = scene_page
     scene, client, lease = scene_live.scene, scene_live.client, scene_live.lease
     click(page_a, page_a.get_by_role("button", name="Take control", exact=True))
     assert wait_until(lambda: lease.holder(time.monotonic()) == source_of(cid_a), 5)
 
-    context_b, page_b, cid_b = open_page(scene_chromium, scene)
+    # A second browser, not just a second context: each has its own (software) GPU process,
+    # so b's WebGL canvas does not queue behind a's rendering; and it is a second operator.
+    browser_b = launch_chromium(scene_playwright)
+    context_b, page_b, cid_b = open_page(browser_b, scene)
     seen: list[dict] = []  # every status from here on (the listener only appends)
     client.add_status_listener(seen.append)
     try:
@@ -379,4 +400,5 @@ def test_a_second_browser_cannot_move_the_target_while_the_first_holds_the_lease
     finally:
         client.remove_status_listener(seen.append)
         context_b.close()
+        browser_b.close()
     assert set(PRESETS) >= {"Reach", "Side"}
