@@ -281,6 +281,8 @@ def block_measure(J_base, row0, row1, cols, code, W):
 
 @njit(**_JIT)
 def _intersect(lo, hi, lo2, hi2):
+    """Intersect [lo, hi] with the lower-priority [lo2, hi2]. Where they do not overlap, the
+    result is the point of [lo, hi] nearest to [lo2, hi2]: the higher priority always holds."""
     new_lo = max(lo, lo2)
     new_hi = min(hi, hi2)
     if new_lo > new_hi:  # keep the higher-priority box: its point nearest to [lo2, hi2]
