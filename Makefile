@@ -52,7 +52,7 @@ format: $(STAMP)
 	$(VENV)/bin/ruff format server tests bench examples
 	$(VENV)/bin/ruff check --fix server tests bench examples
 
-bench: $(BENCH_STAMP)
+bench: $(BENCH_STAMP) $(KERNELS)
 	$(PY) bench/bench_ik.py
 	$(PY) bench/bench_measures.py
 	$(PY) bench/bench_solve.py

@@ -2,7 +2,8 @@
 
 Starts `cram-teleop serve --headless --with-drive-sim` (or uses `--url`/`--token` of a
 running one), then sends a bounded load from a few concurrent httpx clients (keep-alive,
-one per thread) and prints requests per second and p50/p99 latency per endpoint::
+one per thread) and prints requests per second, p50/p99 latency and the server (web)
+process's CPU time per request for each endpoint (the last only for a server it started)::
 
     .venv/bin/python bench/bench_api.py --requests 2000 --concurrency 4
 """
@@ -10,10 +11,13 @@ one per thread) and prints requests per second and p50/p99 latency per endpoint:
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import statistics
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -28,11 +32,16 @@ def run_load(
     requests: int,
     concurrency: int,
     expect_status: int,
-) -> tuple[float, np.ndarray]:
+    cpu_s: Callable[[], float] | None = None,
+) -> tuple[float, np.ndarray, float]:
     """Send `requests` requests over `concurrency` threads.
 
+    Args:
+        cpu_s: the server process's CPU time so far [s] (None: not known).
+
     Returns:
-        (requests per second, latencies [s] of every request).
+        (requests per second, latencies [s] of every request, server CPU time [s] spent
+        while the timed requests ran, NaN when `cpu_s` is None).
     """
     per_thread = [
         requests // concurrency + (i < requests % concurrency) for i in range(concurrency)
@@ -59,15 +68,23 @@ def run_load(
     threads = [threading.Thread(target=worker, args=(i,)) for i in range(concurrency)]
     for t in threads:
         t.start()
-    start.wait()
+    start.wait()  # every worker has finished its warm-up
+    cpu0 = cpu_s() if cpu_s else math.nan
     t0 = time.perf_counter()
     for t in threads:
         t.join()
     wall = time.perf_counter() - t0
+    cpu = (cpu_s() - cpu0) if cpu_s else math.nan
     if errors:
         raise SystemExit(f"{len(errors)} unexpected answers, first: {errors[0]}")
     flat = np.array([x for per in latencies for x in per])
-    return requests / wall, flat
+    return requests / wall, flat, cpu
+
+
+def process_cpu_s(pid: int) -> float:
+    """User + system CPU time [s] of process `pid` so far (Linux /proc; its own threads only)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -89,6 +106,14 @@ def main(argv: list[str] | None = None) -> int:
     else:
         server = CramServer().start()
         url, token = server.url, server.token
+    cpu_s = None
+    idle_ms_per_s = math.nan
+    if server is not None and server.proc is not None and Path("/proc/self/stat").exists():
+        pid = server.proc.pid
+        cpu_s = lambda: process_cpu_s(pid)  # noqa: E731
+        c0 = cpu_s()
+        time.sleep(2.0)
+        idle_ms_per_s = 1e3 * (cpu_s() - c0) / 2.0
     try:
         with httpx.Client(
             base_url=url + "/api/v1", headers={"Authorization": f"Bearer {token}"}, timeout=10
@@ -101,7 +126,9 @@ def main(argv: list[str] | None = None) -> int:
         ]
         rows = []
         for name, request, status in cases:
-            rps, lat = run_load(request, base, token, args.requests, args.concurrency, status)
+            rps, lat, cpu = run_load(
+                request, base, token, args.requests, args.concurrency, status, cpu_s
+            )
             rows.append(
                 (
                     name,
@@ -110,17 +137,27 @@ def main(argv: list[str] | None = None) -> int:
                     1e3 * float(np.percentile(lat, 50)),
                     1e3 * float(np.percentile(lat, 99)),
                     1e3 * statistics.fmean(lat),
+                    1e3 * cpu / len(lat),
                 )
             )
     finally:
         if server is not None:
             server.stop()
 
-    print(f"\nloopback, {args.concurrency} concurrent keep-alive clients, {url}")
+    print(
+        f"\nloopback, {args.concurrency} concurrent keep-alive clients, {url}; "
+        f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}"
+    )
+    print(
+        "server CPU = user + system time of the serve (web) process per request, its "
+        f"background work included (idle: {idle_ms_per_s:.1f} ms of CPU per s)"
+    )
     header = f"{'endpoint':<12} {'requests':>8} {'req/s':>8} {'p50 [ms]':>9} {'p99 [ms]':>9} "
-    print(header + f"{'mean [ms]':>9}")
-    for name, n, rps, p50, p99, mean in rows:
-        print(f"{name:<12} {n:>8d} {rps:>8.0f} {p50:>9.2f} {p99:>9.2f} {mean:>9.2f}")
+    print(header + f"{'mean [ms]':>9} {'server CPU [ms]':>15}")
+    for name, n, rps, p50, p99, mean, cpu_ms in rows:
+        print(
+            f"{name:<12} {n:>8d} {rps:>8.0f} {p50:>9.2f} {p99:>9.2f} {mean:>9.2f} {cpu_ms:>15.2f}"
+        )
     return 0
 
 

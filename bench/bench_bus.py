@@ -112,6 +112,7 @@ def spawn(*args: str) -> subprocess.Popen:
 def measure(topology: str, count: int, rate_hz: float) -> dict[str, float]:
     from cram_teleop.adapters.bus import JointBus, open_session
     from cram_teleop.adapters.wire import Flags
+    from cram_teleop.core.configurations import cram_configurations
 
     endpoint = free_endpoint()
     timeout_s = count / rate_hz + 20.0
@@ -145,7 +146,7 @@ def measure(topology: str, count: int, rate_hz: float) -> dict[str, float]:
             children.append(sub)
             if not alive.wait(20):
                 raise RuntimeError("the subscriber did not come up")
-            q = np.array([0.65] + [0.0] * (N - 1))
+            q = np.array(cram_configurations().q("straight"))
             dq = np.zeros(N)
             for _ in range(100):  # warm-up: let the subscription reach the publisher
                 bus.publish_command(q, dq, Flags.NONE)
@@ -182,7 +183,8 @@ def main(count: int = 2000, rate_hz: float = 500.0, topologies=("peer", "router"
     print(f"# joint bus latency, {N}-joint commands at {rate_hz:g} Hz, {count} per topology")
     print(
         f"# {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-        f"Python {platform.python_version()}, eclipse-zenoh {version('eclipse-zenoh')}"
+        f"Python {platform.python_version()}, eclipse-zenoh {version('eclipse-zenoh')}, "
+        f"load average at the start {os.getloadavg()[0]:.1f}"
     )
     header = f"{'topology':<10}{'received':>10}{'p50 µs':>10}{'p99 µs':>10}{'max µs':>10}"
     header += f"{'put p50':>10}{'put p99':>10}"

@@ -1,7 +1,8 @@
-"""IK step benchmark: one cram_teleop.ik_step on CRAM beside its parts and two peers.
+"""IK step benchmark: one IK step (`StepPlan.step`) on CRAM beside its parts and two peers.
 
 One step = FK + Jacobian + damping measure + damped solve + null space + limits, computed by
-the compiled kernel. Peers in the same run: the same step in NumPy + Pinocchio (the test
+the compiled kernel with a plan built once (as the controller does); `ik_step`, which builds
+the plan on every call, is timed beside it. Peers in the same run: the same step in NumPy + Pinocchio (the test
 suite's reference implementation, which the kernel matches to 1e-12), a bare numpy DLS step
 (FK + J + 6x6 solve, nothing else), and one pink step (FrameTask + ConfigurationLimit, daqp).
 Single-threaded BLAS. Prints median and p99 [us].
@@ -25,7 +26,8 @@ import numpy as np
 import pinocchio as pin
 
 from cram_teleop.core import _kernels, measures
-from cram_teleop.core.ik import IKParams, ik_step
+from cram_teleop.core.configurations import cram_configurations
+from cram_teleop.core.ik import IKParams, StepPlan, ik_step
 from cram_teleop.core.robot import load_robot
 from cram_teleop.core.transforms import pose_error
 
@@ -47,7 +49,7 @@ def timeit(fn, n: int) -> np.ndarray:
 
 def main(n: int = 20000) -> None:
     robot = load_robot()
-    q = np.array([0.65, 0.51, -0.54, -0.3, 0.67, -0.84, 0.74, -0.89, 0.01, -0.54, -0.3, 0.34])
+    q = np.array(cram_configurations().q("research_home"))  # well-conditioned, Δ_H ≈ 0.65
     T_goal = robot.fk(q + 0.01)
     dt = 0.002
     tick = IKParams(max_linear_step=0.25 * dt, max_angular_step=1.0 * dt, alpha=0.5 * dt)
@@ -69,11 +71,15 @@ def main(n: int = 20000) -> None:
             q, c.placements, c.axes, c.revolute, c.ee_joint, c.M_ee, T_out, J_out
         )
 
+    tick_plan, solver_plan = StepPlan(robot, tick), StepPlan(robot, solver)
     cases = {
-        "ik_step (controller tick: dt, a_max, null space)": lambda: ik_step(
-            robot, q, T_goal, tick, dt=dt, dq_prev=np.zeros(12)
+        "ik_step (controller tick: dt, a_max, null space)": lambda: tick_plan.step(
+            q, T_goal, dt=dt, dq_prev=np.zeros(12)
         ),
-        "ik_step (solver: position box only)": lambda: ik_step(robot, q, T_goal, solver),
+        "ik_step (solver: position box only)": lambda: solver_plan.step(q, T_goal),
+        "  ik_step(robot, q, T, params): the plan built per call": lambda: ik_step(
+            robot, q, T_goal, solver
+        ),
         "  part: FK + Jacobian (kernel)": kernel_fk,
         "  part: FK + Jacobian (pinocchio)": lambda: robot.kinematics(q),
         "  for scale: pose error with pin.log3 in NumPy": lambda: pose_error(T_goal, T),
@@ -97,7 +103,10 @@ def main(n: int = 20000) -> None:
         )
     except ImportError:
         print("(pink not installed: `make bench` installs the bench extra)")
-    print(f"{n} calls each, times in microseconds\n")
+    print(
+        f"{n} calls each, times in microseconds; {os.cpu_count()} CPUs, "
+        f"load average at the start {os.getloadavg()[0]:.1f}\n"
+    )
     print("| case | median | p99 |")
     print("|---|---|---|")
     for name, fn in cases.items():

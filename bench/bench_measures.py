@@ -27,8 +27,9 @@ from collections.abc import Callable
 import numpy as np
 
 from cram_teleop.core import measures
+from cram_teleop.core.configurations import cram_configurations
 
-W_PEG = np.diag([1.0, 1.0, 10.0])  # the peg-in-hole task ellipsoid, eq. (19)
+W_PEG = cram_configurations().weights("peg_in_hole").matrix  # the task ellipsoid of eq. (19)
 
 
 def naive_harmonic(J: np.ndarray) -> float | np.ndarray:
@@ -125,7 +126,10 @@ def main(
             repeats // 20,
         ),
     ]
-    print(f"numpy {np.__version__}, Python {platform.python_version()}, {platform.machine()}")
+    print(
+        f"numpy {np.__version__}, Python {platform.python_version()}, {platform.machine()}, "
+        f"{os.cpu_count()} CPUs, load average at the start {os.getloadavg()[0]:.1f}"
+    )
     overhead = np.median(time_calls(lambda: None, repeats)) / 1e3
     print(f"timer + call overhead, included below: {overhead:.2f} µs per call")
     print(f"{'case':<34} {'impl':<8} {'median µs':>12} {'p99 µs':>12} {'blocks/s':>14}")

@@ -36,7 +36,6 @@ import time
 import numpy as np
 
 N = 12
-HOME_Q = (0.65, 0.0, 0.4, 0.0, 0.4, 0.0, 0.4, 0.0, 0.4, 0.0, 0.3, 0.0)
 
 
 def stop(proc: subprocess.Popen) -> None:
@@ -167,6 +166,7 @@ def main(
     from cram_teleop.adapters.ctrl_bus import ControllerClient
     from cram_teleop.adapters.scene import SceneServer
     from cram_teleop.control.lease import ControlLease
+    from cram_teleop.core.configurations import cram_configurations
     from cram_teleop.core.robot import load_robot
     from cram_teleop.core.transforms import matrix_to_wxyz
     from cram_teleop.testing import free_port, launch_chromium, spawn_cram
@@ -189,7 +189,7 @@ def main(
                 raise RuntimeError("the controller or the drive did not come up")
             enable(client)
             robot = load_robot()
-            T = robot.fk(np.array(HOME_Q))
+            T = robot.fk(np.array(cram_configurations().q("home")))
             home = {"position": T[:3, 3].tolist(), "wxyz": matrix_to_wxyz(T[:3, :3]).tolist()}
             client.send_target(home, "bench")
             client.wait_status(

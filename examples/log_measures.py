@@ -19,9 +19,10 @@ import time
 from pathlib import Path
 
 from cram_teleop.client import Client
+from cram_teleop.core.measures import Measures
 from cram_teleop.errors import CramError
 
-MEASURES = ("yoshikawa", "lci", "isotropy", "hmmi", "harmonic_isotropy", "whim")
+MEASURES = Measures._fields  # yoshikawa, lci, isotropy, hmmi, harmonic_isotropy, whim
 COLUMNS = (
     "tick",
     "time_s",

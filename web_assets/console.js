@@ -2,9 +2,14 @@
  *
  * Streams twist jogs over the WebSocket /api/v1/stream while an enable (deadman) input is
  * held: the gamepad's LB button (teleop_twist_joy's enable_button), or any held jog key.
- * Every 50 ms the page sends either the current twist or a heartbeat; the server stops a
- * jog after 200 ms of silence and jogs expire in the controller by themselves. Releasing
- * the enable input, losing focus (blur) or visibility sends a zero twist at once.
+ * The socket and the 50 ms jog refresh live in a Web Worker (jog_worker.js), so the 3D
+ * scene's rendering on this page's thread cannot starve a held jog; the page tells the
+ * worker what to hold on each key event (and each gamepad poll). The server stops a jog
+ * after 250 ms of silence and jogs expire in the controller by themselves. Releasing the
+ * enable input, losing focus (blur) or visibility sends a zero twist at once.
+ *
+ * What the page shows is what the server does: "jogging" only while the jog is accepted;
+ * a jog refused (another client holds control, not enabled) says so and why.
  *
  * Units: linear [m/s], angular [rad/s]; axes of the selected frame (base {1} or tool {13}).
  */
@@ -12,8 +17,11 @@
 
 (() => {
   const API = "/api/v1";
-  const TICK_MS = 50; // heartbeat / jog period
-  const JOG_DURATION_S = 0.1; // each twist holds this long unless refreshed
+  const TICK_MS = 50; // gamepad poll and liveness period (the worker refreshes the jog)
+  // Each twist holds this long unless refreshed: four refresh periods (the stream allows at
+  // most 0.2 s), so that late refreshes on a busy machine do not expire the
+  // jog mid-hold; a release sends an explicit zero twist at once, not a lapse.
+  const JOG_DURATION_S = 0.2;
   const DEADZONE = 0.1; // stick dead zone, as teleop_twist_joy's joy_node
 
   // Standard Gamepad mapping (https://w3c.github.io/gamepad/#remapping)
@@ -64,8 +72,10 @@
   // --- state ------------------------------------------------------------------------------
 
   const ui = {
-    ws: null,
+    worker: null,
     connected: false,
+    refusal: null, // why the server refused the held jog (cleared on release)
+    keysPaused: false, // the 3D view has the keyboard
     lastState: null,
     moving: false, // a non-zero twist was sent and not yet released
     keys: new Set(),
@@ -74,6 +84,7 @@
     limits: { linear: 0.25, angular: 1.0 }, // ee_speed_max, ee_angular_speed_max
     sent: { twist: 0, heartbeat: 0, release: 0 },
     messageTimer: null,
+    lastHold: null,
   };
   window.cramConsole = ui; // for debugging (and tests)
 
@@ -116,30 +127,47 @@
   function connect() {
     const scheme = location.protocol === "https:" ? "wss:" : "ws:";
     const url = `${scheme}//${location.host}${API}/stream?rate=20&client_id=${encodeURIComponent(clientId)}`;
-    const ws = new WebSocket(url, ["cram.v1", "bearer." + token]);
-    ui.ws = ws;
-    ws.onopen = () => { ui.connected = true; setBadge("link", "online", "ok"); };
-    ws.onclose = () => {
-      ui.connected = false;
-      ui.moving = false;
-      setBadge("link", "offline", "bad");
-      setTimeout(connect, 1000);
+    const worker = new Worker("/assets/jog_worker.js");
+    ui.worker = worker;
+    worker.onmessage = (event) => {
+      const m = event.data;
+      if (m.type === "open") {
+        ui.connected = true;
+        setBadge("link", "online", "ok");
+      } else if (m.type === "close") {
+        ui.connected = false;
+        ui.moving = false;
+        setBadge("link", "offline", "bad");
+        showJog();
+      } else if (m.type === "sent") {
+        ui.sent = m.sent;
+      } else if (m.type === "dropped") {
+        // The worker gave up on a page it did not hear from. If the key is still down when
+        // the page runs again (a release would have been handled first), the next tick
+        // holds the jog again instead of leaving the held key dead until it is pressed anew.
+        ui.moving = false;
+        ui.lastHold = null;
+        message(m.reason);
+        showJog();
+      } else if (m.type === "message") {
+        const msg = m.msg;
+        if (msg.type === "state" && msg.state) showState(msg.state);
+        else if (msg.type === "error") {
+          if (ui.moving && msg.status === 409) {
+            ui.refusal = msg.holder ? `jog refused: control held by ${msg.holder}` : `jog refused: ${msg.detail}`;
+            showJog();
+          }
+          message(msg.detail);
+        } else if (msg.type === "halted") message(msg.reason);
+      }
     };
-    ws.onmessage = (event) => {
-      let msg;
-      try { msg = JSON.parse(event.data); } catch (_) { return; }
-      if (msg.type === "state" && msg.state) showState(msg.state);
-      else if (msg.type === "error") message(msg.detail);
-      else if (msg.type === "halted") message(msg.reason);
-    };
+    worker.postMessage({ op: "connect", url, protocols: ["cram.v1", "bearer." + token] });
   }
 
   function send(msg) {
-    if (ui.ws && ui.ws.readyState === WebSocket.OPEN) {
-      ui.ws.send(JSON.stringify(msg));
-      return true;
-    }
-    return false;
+    if (!ui.worker || !ui.connected) return false;
+    ui.worker.postMessage({ op: "send", msg });
+    return true;
   }
 
   // --- inputs -> twist ---------------------------------------------------------------------
@@ -210,28 +238,46 @@
   const isZero = (t) => t.linear.every((v) => v === 0) && t.angular.every((v) => v === 0);
 
   function release() {
-    if (ui.moving) {
-      send({ type: "twist", linear: [0, 0, 0], angular: [0, 0, 0], frame: $("frame").value, duration: 0.05 });
-      ui.sent.release += 1;
-    }
+    if (ui.moving && ui.worker) ui.worker.postMessage({ op: "release" });
     ui.moving = false;
-    $("jogging").textContent = "idle";
-    $("jogging").classList.remove("active");
+    ui.refusal = null;
+    ui.lastHold = null;
+    showJog();
+  }
+
+  function hold(twist) {
+    const jog = { type: "twist", ...twist, frame: $("frame").value, duration: JOG_DURATION_S };
+    const key = JSON.stringify(jog);
+    if (key !== ui.lastHold) ui.worker.postMessage({ op: "hold", jog });
+    ui.lastHold = key;
+    ui.moving = true;
+    showJog();
   }
 
   function tick() {
+    if (ui.worker) ui.worker.postMessage({ op: "alive" });
     const twist = canMove() ? currentTwist() : null;
-    if (twist && !isZero(twist)) {
-      if (send({ type: "twist", ...twist, frame: $("frame").value, duration: JOG_DURATION_S })) {
-        ui.moving = true;
-        ui.sent.twist += 1;
-        $("jogging").textContent = "jogging";
-        $("jogging").classList.add("active");
-      }
-      return;
+    if (twist && !isZero(twist)) hold(twist);
+    else release();
+  }
+
+  /* The jog line tells the truth: refused (and why) beats "jogging". */
+  function showJog() {
+    const el = $("jogging");
+    let text = "idle";
+    let kind = null;
+    if (ui.moving) {
+      const s = ui.lastState;
+      const holder = s && s.lease_holder;
+      if (ui.refusal) text = ui.refusal;
+      else if (holder && holder !== clientId) text = `jog refused: control held by ${holder}`;
+      else if (s && !s.enabled) text = `jog refused: not enabled (${s.code}): press Enable`;
+      else text = "jogging";
+      kind = text === "jogging" ? "active" : "refused";
     }
-    release();
-    if (send({ type: "heartbeat" })) ui.sent.heartbeat += 1;
+    if (el.textContent !== text) el.textContent = text;
+    el.classList.toggle("active", kind === "active");
+    el.classList.toggle("refused", kind === "refused");
   }
 
   function stop() {
@@ -256,7 +302,7 @@
     event.preventDefault();
     if (!ui.keys.has(event.code)) {
       ui.keys.add(event.code);
-      tick(); // respond at once, not at the next period
+      tick(); // respond at once, not at the next poll
     }
   });
   document.addEventListener("keyup", (event) => {
@@ -267,7 +313,17 @@
     else tick();
   });
   const letGo = () => { ui.keys.clear(); ui.shift = false; release(); };
-  window.addEventListener("blur", letGo);
+
+  /* A click in the 3D view gives the (cross-origin) scene the keyboard: its keys then move
+   * the camera and never reach this page. Say so plainly until the focus is back. */
+  function showKeysPaused() {
+    const inScene = document.activeElement === $("scene");
+    ui.keysPaused = inScene;
+    $("keys-paused").hidden = !inScene;
+  }
+  window.addEventListener("blur", () => { letGo(); setTimeout(showKeysPaused, 0); });
+  window.addEventListener("focus", showKeysPaused);
+  $("keys-paused").addEventListener("click", () => { window.focus(); $("stop").focus(); showKeysPaused(); });
   document.addEventListener("visibilitychange", () => {
     if (document.visibilityState !== "visible") letGo();
   });
@@ -275,8 +331,8 @@
 
   $("stop").addEventListener("click", stop);
   $("enable").addEventListener("click", () => action("POST", "/enable", "enabled"));
-  $("take-lease").addEventListener("click", () => action("POST", "/lease", "lease taken"));
-  $("release-lease").addEventListener("click", () => action("DELETE", "/lease", "lease released"));
+  $("take-control").addEventListener("click", () => action("POST", "/lease", "you have control"));
+  $("release-control").addEventListener("click", () => action("DELETE", "/lease", "control released"));
   for (const [input, out, digits] of [["linear-scale", "linear-out", 3], ["angular-scale", "angular-out", 2]]) {
     $(input).addEventListener("input", () => { $(out).textContent = Number($(input).value).toFixed(digits); });
   }
@@ -294,14 +350,19 @@
 
   function showState(s) {
     ui.lastState = s;
-    const bad = ["ESTOP", "DRIVE_LOST", "INVALID_INPUT"];
-    const warn = ["HALTED_STALE_INPUT", "JOINT_LIMIT", "NEAR_SINGULAR"];
+    const bad = ["ESTOP", "DRIVE_LOST", "DRIVE_FAULT", "CONTROLLER_LOST", "INVALID_INPUT",
+      "COLLISION_STOP"];
+    const warn = ["HALTED_STALE_INPUT", "JOINT_LIMIT", "NEAR_SINGULAR", "NEAR_COLLISION",
+      "UNREACHABLE"];
     setBadge("code", s.code, bad.includes(s.code) ? "bad" : warn.includes(s.code) ? "warn" : "ok");
+    $("code").title = [s.activity, ...(s.conditions || [])].filter(Boolean).join(" · ");
     setBadge("mode", s.mode);
     setBadge("drive", s.drive_connected ? "drive ok" : "drive lost", s.drive_connected ? "ok" : "bad");
     const holder = s.lease_holder;
-    setBadge("lease", "lease: " + (holder ? (holder === clientId ? "you" : holder) : "free"),
-      holder && holder !== clientId ? "warn" : null);
+    const held = "control: " + (holder ? (holder === clientId ? "you" : holder) : "free");
+    setBadge("lease", held, holder && holder !== clientId ? "warn" : null);
+    $("lease").title = "who has control (the lease): " + (holder || "nobody");
+    showJog();
     $("ee-position").textContent = s.ee.position.map((v) => fmt(v)).join(", ");
     $("errors").textContent = `${fmt(s.error_position, 4)}, ${fmt(s.error_rotation, 4)}`;
     $("lambda").textContent = fmt(s.lambda, 4);

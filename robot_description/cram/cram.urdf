@@ -12,6 +12,10 @@
       <geometry><box size="0.06 0.06 1.4000000000000001"/></geometry>
       <material name="rail"/>
     </visual>
+    <collision>
+      <origin xyz="0.0 0.0 0.65" rpy="0.0 0.0 0.0"/>
+      <geometry><box size="0.06 0.06 1.4000000000000001"/></geometry>
+    </collision>
   </link>
   <link name="link_1">
     <visual>
@@ -24,6 +28,14 @@
       <geometry><cylinder radius="0.02" length="0.105"/></geometry>
       <material name="link"/>
     </visual>
+    <collision>
+      <origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/>
+      <geometry><cylinder radius="0.09" length="0.09"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0.0 0.0525 0.0" rpy="0.0 1.5707963267948966 1.5707963267948966"/>
+      <geometry><cylinder radius="0.032" length="0.105"/></geometry>
+    </collision>
   </link>
   <joint name="joint_1" type="prismatic">
     <parent link="frame_1"/>
@@ -45,6 +57,10 @@
       <geometry><sphere radius="0.03"/></geometry>
       <material name="ujoint"/>
     </visual>
+    <collision>
+      <origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.032"/></geometry>
+    </collision>
   </link>
   <joint name="joint_2" type="revolute">
     <parent link="frame_2"/>
@@ -71,6 +87,14 @@
       <geometry><cylinder radius="0.02" length="0.25"/></geometry>
       <material name="link"/>
     </visual>
+    <collision>
+      <origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.032"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0.125 0.0 0.0" rpy="0.0 1.5707963267948966 0.0"/>
+      <geometry><cylinder radius="0.032" length="0.25"/></geometry>
+    </collision>
   </link>
   <joint name="joint_3" type="revolute">
     <parent link="frame_3"/>
@@ -92,6 +116,10 @@
       <geometry><sphere radius="0.03"/></geometry>
       <material name="ujoint"/>
     </visual>
+    <collision>
+      <origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.032"/></geometry>
+    </collision>
   </link>
   <joint name="joint_4" type="revolute">
     <parent link="frame_4"/>
@@ -118,6 +146,14 @@
       <geometry><cylinder radius="0.02" length="0.25"/></geometry>
       <material name="link"/>
     </visual>
+    <collision>
+      <origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.032"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0.125 0.0 0.0" rpy="0.0 1.5707963267948966 0.0"/>
+      <geometry><cylinder radius="0.032" length="0.25"/></geometry>
+    </collision>
   </link>
   <joint name="joint_5" type="revolute">
     <parent link="frame_5"/>
@@ -139,6 +175,10 @@
       <geometry><sphere radius="0.03"/></geometry>
       <material name="ujoint"/>
     </visual>
+    <collision>
+      <origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.032"/></geometry>
+    </collision>
   </link>
   <joint name="joint_6" type="revolute">
     <parent link="frame_6"/>
@@ -165,6 +205,14 @@
       <geometry><cylinder radius="0.02" length="0.25"/></geometry>
       <material name="link"/>
     </visual>
+    <collision>
+      <origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.032"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0.125 0.0 0.0" rpy="0.0 1.5707963267948966 0.0"/>
+      <geometry><cylinder radius="0.032" length="0.25"/></geometry>
+    </collision>
   </link>
   <joint name="joint_7" type="revolute">
     <parent link="frame_7"/>
@@ -186,6 +234,10 @@
       <geometry><sphere radius="0.03"/></geometry>
       <material name="ujoint"/>
     </visual>
+    <collision>
+      <origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.032"/></geometry>
+    </collision>
   </link>
   <joint name="joint_8" type="revolute">
     <parent link="frame_8"/>
@@ -212,6 +264,14 @@
       <geometry><cylinder radius="0.02" length="0.25"/></geometry>
       <material name="link"/>
     </visual>
+    <collision>
+      <origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.032"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0.125 0.0 0.0" rpy="0.0 1.5707963267948966 0.0"/>
+      <geometry><cylinder radius="0.032" length="0.25"/></geometry>
+    </collision>
   </link>
   <joint name="joint_9" type="revolute">
     <parent link="frame_9"/>
@@ -233,6 +293,10 @@
       <geometry><sphere radius="0.03"/></geometry>
       <material name="ujoint"/>
     </visual>
+    <collision>
+      <origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.032"/></geometry>
+    </collision>
   </link>
   <joint name="joint_10" type="revolute">
     <parent link="frame_10"/>
@@ -254,6 +318,10 @@
       <geometry><sphere radius="0.03"/></geometry>
       <material name="ujoint"/>
     </visual>
+    <collision>
+      <origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.032"/></geometry>
+    </collision>
   </link>
   <joint name="joint_11" type="revolute">
     <parent link="frame_11"/>
@@ -280,6 +348,14 @@
       <geometry><cylinder radius="0.02" length="0.069"/></geometry>
       <material name="link"/>
     </visual>
+    <collision>
+      <origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.032"/></geometry>
+    </collision>
+    <collision>
+      <origin xyz="0.0 0.0 0.0345" rpy="0.0 0.0 0.0"/>
+      <geometry><cylinder radius="0.032" length="0.069"/></geometry>
+    </collision>
   </link>
   <joint name="joint_12" type="revolute">
     <parent link="frame_12"/>
@@ -299,6 +375,10 @@
       <geometry><sphere radius="0.015"/></geometry>
       <material name="tip"/>
     </visual>
+    <collision>
+      <origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.02"/></geometry>
+    </collision>
   </link>
   <joint name="dh_12" type="fixed">
     <parent link="link_12"/>

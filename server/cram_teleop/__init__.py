@@ -3,7 +3,7 @@
 Importing this package has no side effects: nothing is loaded, opened or started. The public
 face of the kinematics core is re-exported here::
 
-    from cram_teleop import load_robot, ik_step, solve, IKParams
+    from cram_teleop import load_robot, ik_step, solve, IKParams, StepPlan
     from cram_teleop import measures
 """
 
@@ -16,8 +16,10 @@ __all__ = [
     "InvalidInput",
     "Robot",
     "RobotModelError",
+    "StepPlan",
     "ik_step",
     "load_robot",
+    "measures",
     "solve",
 ]
 
@@ -29,7 +31,11 @@ def __getattr__(name: str):  # lazy: keep `import cram_teleop` cheap (no pinocch
         from cram_teleop.core import robot
 
         return getattr(robot, name)
-    if name in ("IKParams", "ik_step", "solve"):
+    if name == "measures":
+        from cram_teleop.core import measures
+
+        return measures
+    if name in ("IKParams", "StepPlan", "ik_step", "solve"):
         from cram_teleop.core import ik
 
         return getattr(ik, name)

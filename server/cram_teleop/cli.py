@@ -25,6 +25,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "compare the damping choices on the same trajectories",
     ),
     "workspace": ("cram_teleop.app.research_cli.workspace", "map the WHIM over the workspace"),
+    "inspect-bay": (
+        "cram_teleop.app.research_cli.inspect_bay",
+        "drive to every inspection point of an environment, with and without the damper",
+    ),
 }
 
 

@@ -6,6 +6,8 @@ Example::
 
     with Client("http://127.0.0.1:8000", token="...") as cram:
         print(cram.state()["code"])
+        if cram.status().code is StatusCode.ESTOP:  # typed: a `StatusView`
+            cram.enable()
         result = cram.move_to({"position": [0.6, 0.6, 1.0], "wxyz": [1, 0, 0, 0]}, timeout=5)
         print(result["reached"], result["error_position"])
         for state in cram.stream(rate=50):
@@ -14,6 +16,16 @@ Example::
 
 Units are SI (metres, radians, seconds); poses are in the base frame {1} with quaternions
 in `wxyz` order. Every failure is a subclass of `cram_teleop.errors.CramError`.
+
+The states are the API's JSON dicts (`state`, `stream`, ...), or typed (`status`,
+`StateStream.next_status`): a `StatusView`, the frozen view of the controller's status
+that `cram_teleop.control.status_view` derives from `cram_teleop.control.status.Status`
+(one attribute per field, ``code`` a `StatusCode`, ``view.ee.position``, ``view.loop``).
+The status's enums (`StatusCode`, `Activity`, `Condition`, `Mode`) and `StatusView` are
+importable from here; they are loaded on first use, so that importing the client stays
+light (the status module brings the robot's kinematics with it). The configuration is a dict
+(`config`) or typed (`config_view`): a `ConfigView`, one field per row of the one table of
+tunables (`cram_teleop.control.config_view`).
 """
 
 from __future__ import annotations
@@ -22,26 +34,60 @@ import json
 import threading
 import time
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import urlencode, urlsplit, urlunsplit
 
 import httpx
 
 from cram_teleop.errors import CramError
 
+if TYPE_CHECKING:  # at run time loaded on first use (module `__getattr__`)
+    from cram_teleop.control.status import Activity, Condition, Mode, StatusCode
+    from cram_teleop.control.status_view import StatusView
+
 API_PREFIX = "/api/v1"
 DEFAULT_TIMEOUT_S = 10.0
 CLOSE_TIMEOUT_S = 2.0
 
+_STATUS_NAMES = {
+    "Activity": "cram_teleop.control.status",
+    "Condition": "cram_teleop.control.status",
+    "Mode": "cram_teleop.control.status",
+    "StatusCode": "cram_teleop.control.status",
+    "StatusView": "cram_teleop.control.status_view",
+}
+"""The typed status names this module re-exports, and where each is defined."""
+
+
+def __getattr__(name: str) -> Any:
+    if name in _STATUS_NAMES:
+        import importlib
+
+        return getattr(importlib.import_module(_STATUS_NAMES[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _status_view(state: Mapping) -> StatusView:
+    """The typed `StatusView` of a state dict (`control.status_view.status_view`)."""
+    from cram_teleop.control.status_view import status_view
+
+    return status_view(state)
+
+
 __all__ = [
+    "Activity",
     "ApiError",
     "AuthError",
     "Client",
+    "Condition",
     "ConnectionFailed",
     "LeaseConflict",
+    "Mode",
     "NotEnabled",
     "ServerUnavailable",
     "StateStream",
+    "StatusCode",
+    "StatusView",
     "StreamError",
     "ValidationFailed",
 ]
@@ -212,9 +258,22 @@ class Client:
         """The controller's newest state (see GET /api/v1/state)."""
         return self._request("GET", "/state")
 
+    def status(self) -> StatusView:
+        """The controller's newest state, typed: a `StatusView` (``code`` a `StatusCode`,
+        ``ee.position`` [m], ``loop.rate_hz`` [Hz], ...); the API's own keys (``age_s``,
+        ``fresh``, ``lease_holder``) are in `state`."""
+        return _status_view(self.state())
+
     def config(self) -> dict:
         """The controller configuration (flat keys)."""
         return self._request("GET", "/config")
+
+    def config_view(self) -> Any:
+        """The controller configuration, typed: a `ConfigView` (one field per tunable, in its
+        SI unit; choices as their enums; other keys, such as the version, in ``extra``)."""
+        from cram_teleop.control.config_view import config_view
+
+        return config_view(self.config())
 
     # --- moving ---------------------------------------------------------------------------
 
@@ -230,7 +289,8 @@ class Client:
         Returns:
             `{"reached": bool | None, "reason", "code", "error_position" [m],
             "error_rotation" [rad], "elapsed_s", "target"}`. An unreachable target is not an
-            error: `reached` is False at the timeout.
+            error: `reached` is False, with `"reason": "unreachable"` once the controller
+            has given it up, or `"timeout"`.
         """
         params = {"wait": "true" if wait else "false", "timeout": repr(float(timeout))}
         return self._request(
@@ -282,6 +342,22 @@ class Client:
     def configure(self, **patch: Any) -> dict:
         """Patch the configuration (e.g. `lambda_max=0.03, damping="whim"`); the new one."""
         return self._request("PATCH", "/config", json=patch)
+
+    # --- the environment ------------------------------------------------------------------
+
+    def environment(self) -> dict:
+        """The environment in force: `{"name", "source", "obstacles", "inspection_points"}`."""
+        return self._request("GET", "/environment")
+
+    def set_environment(self, urdf: str) -> dict:
+        """Replace the environment by this URDF text (primitives only; the arm stopped, the
+        lease free or held); the new one, once the controller reports it."""
+        headers = {"Content-Type": "application/xml"}
+        return self._request("PUT", "/environment", content=urdf.encode(), headers=headers)
+
+    def remove_environment(self) -> dict:
+        """Remove the environment (the arm stopped); `{"name": None, ...}`."""
+        return self._request("DELETE", "/environment")
 
     # --- the lease ------------------------------------------------------------------------
 
@@ -375,6 +451,14 @@ class StateStream:
             msg = self.recv(left)
             if msg.get("type") == "state" and msg.get("state") is not None:
                 return msg["state"]
+
+    def next_status(self, timeout: float | None = 5.0) -> StatusView:
+        """The next state, typed: a `StatusView` (see `Client.status`)."""
+        return _status_view(self.next_state(timeout))
+
+    def latest_status(self, timeout: float | None = 5.0) -> StatusView:
+        """The newest state, typed: a `StatusView` (see `latest_state`)."""
+        return _status_view(self.latest_state(timeout))
 
     def latest_state(self, timeout: float | None = 5.0) -> dict:
         """The newest state: skips the states queued since the last read (or waits for one)."""

@@ -111,13 +111,25 @@ class CramServer:
         startup_timeout: how long to wait for the API, the controller and the drive [s].
         enable: enable the controller once the drive is connected.
         config: a configuration patch applied once ready (default `CI_CONFIG`).
+        record: record the session (`serve` records by default; a test server does not,
+            whatever the environment says, unless asked).
+        data_dir: where a recording goes when `record` is set (default: a new temporary
+            folder, never the working directory).
+        headless: no viser scene (`--headless`); False serves the scene on a free port
+            (its URL is in `GET /api/v1/info`).
+        realtime: let the controller and the drive ask for SCHED_FIFO, as deployed. Off by
+            default: a test server lives through many tests, and two real-time 500 Hz
+            processes idling beside a software-rendering Chromium on a 2-core machine starved
+            the browser's page for over a second (a held key's jog was then dropped).
 
     Attributes:
         url: `http://127.0.0.1:<port>`.
+        zenoh_endpoint: the Zenoh endpoint `serve` listens on (`tcp/127.0.0.1:<port>`).
         token: the bearer token.
         client: a `Client` for `url` (client id "api").
         home: the end-effector pose after start-up, `{"position", "wxyz"}`.
         log_path: the server's combined stdout/stderr.
+        data_dir: the recordings' folder when `record` is set, else None.
     """
 
     def __init__(
@@ -129,6 +141,10 @@ class CramServer:
         startup_timeout: float = 60.0,
         enable: bool = True,
         config: dict | None = None,
+        record: bool = False,
+        data_dir: str | Path | None = None,
+        headless: bool = True,
+        realtime: bool = False,
     ) -> None:
         self.token = token or secrets.token_urlsafe(16)
         self.initial_q = None if initial_q is None else tuple(float(v) for v in initial_q)
@@ -136,8 +152,17 @@ class CramServer:
         self.startup_timeout = startup_timeout
         self.enable_on_start = enable
         self.config = dict(CI_CONFIG if config is None else config)
+        self.record = bool(record)
+        self.data_dir: Path | None = None
+        if self.record:
+            self.data_dir = (
+                Path(data_dir) if data_dir else Path(tempfile.mkdtemp(prefix="cram-serve-data-"))
+            )
+        self.headless = headless
+        self.realtime = realtime
         self.api_port = 0
         self.url = ""
+        self.zenoh_endpoint = ""
         self.robot_id = f"test{os.getpid()}x{secrets.token_hex(3)}"
         self.proc: subprocess.Popen | None = None
         self.client: Client | None = None
@@ -156,7 +181,7 @@ class CramServer:
             "-m",
             "cram_teleop.cli",
             "serve",
-            "--headless",
+            *(["--headless"] if self.headless else ["--viser-port", str(free_port())]),
             "--with-drive-sim",
             "--host",
             "127.0.0.1",
@@ -166,13 +191,19 @@ class CramServer:
             f"tcp/127.0.0.1:{zenoh_port}",
             "--robot-id",
             self.robot_id,
-            "--token",
-            self.token,
+            f"--token={self.token}",  # one word: a token_urlsafe may begin with "-"
             "--log-level",
             "WARNING",
         ]
+        if not self.realtime:
+            argv += ["--no-realtime"]
         if self.initial_q is not None:
             argv += ["--initial-q", ",".join(repr(v) for v in self.initial_q)]
+        # explicit: the environment (CRAM_* is not passed on) must not decide where files go
+        if self.data_dir is not None:
+            argv += ["--data-dir", str(self.data_dir)]
+        else:
+            argv += ["--no-record"]
         return argv + self.extra_args
 
     def start(self) -> CramServer:
@@ -180,8 +211,10 @@ class CramServer:
         for attempt in range(3):  # a free port can be taken between the probe and the bind
             self.api_port = free_port()
             self.url = f"http://127.0.0.1:{self.api_port}"
+            zenoh_port = free_port()
+            self.zenoh_endpoint = f"tcp/127.0.0.1:{zenoh_port}"
             self.proc = subprocess.Popen(
-                self._argv(free_port()),
+                self._argv(zenoh_port),
                 stdout=self._log_file,
                 stderr=subprocess.STDOUT,
                 env=_clean_env(),
@@ -347,12 +380,15 @@ def cram_server_options() -> dict:
     return {}
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def cram_server(cram_server_options: dict) -> Iterator[CramServer]:
-    """A running `cram-teleop serve --headless --with-drive-sim` (session-wide).
+    """A running `cram-teleop serve --headless --with-drive-sim`, shared by a module's tests.
 
     Has `.url`, `.token` and `.client` (a `cram_teleop.client.Client`). Tests share it: call
-    `cram_server.reset()` (or use `cram_client`) to start from the enabled start pose.
+    `cram_server.reset()` (or use `cram_client`) to start from the enabled start pose. It
+    stops when the module's last test ends: its 500 Hz controller and drive take about a
+    third of a core even at rest, which a browser test in a later module would otherwise
+    compete with.
     """
     server = _acquire(cram_server_options)
     try:

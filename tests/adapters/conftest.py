@@ -43,14 +43,18 @@ class FakePort:
         self._lock = threading.Lock()
         self._status: dict | None = None
         self._listeners: list[Callable[[dict], None]] = []
+        self.environment = None  # the environment in force (a LoadedEnvironment)
         self.config = {
             "rate_hz": 500.0,
+            "null_space_rate": 0.5,
+            "influence_distance_m": 0.05,
+            "security_distance_m": 0.005,
+            "damper_gain": 0.25,
             "ik": {
                 "lambda_max": 0.02,
                 "threshold": 0.1,
                 "damping": "harmonic_isotropy",
                 "constant_lambda": 0.01,
-                "alpha": 0.5,
                 "null_space": "paper",
                 "dead_zone": 0.7853981633974483,
                 "W": np.eye(3).tolist(),
@@ -98,6 +102,10 @@ class FakePort:
     def get_config(self, timeout: float = 1.0) -> dict | None:
         return self.config
 
+    def send_environment(self, loaded, urdf, source: str) -> None:
+        self._record("send_environment", urdf, source)
+        self.environment = loaded
+
     @property
     def status(self) -> dict | None:
         return self._status
@@ -122,6 +130,8 @@ class FakePort:
             "tick": 1,
             "time": time.monotonic(),
             "code": "IDLE",
+            "activity": "HOLDING",
+            "conditions": [],
             "mode": "HOLD",
             "source": "",
             "q_command": q.tolist(),

@@ -69,6 +69,8 @@ class FakeController:
         self._status: dict | None = d
         self.reach = reach
         self.answers_config = True
+        self.environment = None  # the environment in force (a LoadedEnvironment)
+        self.refuse_environment = ""  # a reason: the controller refuses the next environment
         self.calls: list[tuple[str, object, str]] = []
         self._cond = threading.Condition()
         self._listeners = []
@@ -100,6 +102,7 @@ class FakeController:
             target=pose,
             mode="TARGET",
             code="CONVERGED" if self.reach else "TRACKING",
+            activity="CONVERGED" if self.reach else "TRACKING",
             error_position=err,
             error_rotation=0.0,
             source=source,
@@ -113,11 +116,18 @@ class FakeController:
 
     def stop(self, source: str) -> None:
         self.calls.append(("stop", None, source))
-        self.publish(stop_latched=True, enabled=False, code="ESTOP", mode="STOPPED", target=None)
+        self.publish(
+            stop_latched=True,
+            enabled=False,
+            code="ESTOP",
+            activity="STOPPED",
+            mode="STOPPED",
+            target=None,
+        )
 
     def enable(self, source: str) -> None:
         self.calls.append(("enable", None, source))
-        self.publish(stop_latched=False, enabled=True, code="IDLE", mode="HOLD")
+        self.publish(stop_latched=False, enabled=True, code="IDLE", activity="HOLDING", mode="HOLD")
 
     def configure(self, patch: dict, source: str) -> None:
         self.calls.append(("configure", copy.deepcopy(patch), source))
@@ -126,6 +136,18 @@ class FakeController:
 
     def report_rejected(self, reason: str, source: str) -> None:
         self.calls.append(("rejected", reason, source))
+
+    def send_environment(self, loaded, urdf, source: str) -> None:
+        self.calls.append(("environment", urdf, source))
+        if self.refuse_environment:
+            reason = f"environment refused: {self.refuse_environment}"
+            self.publish(rejected=self._status["rejected"] + 1, last_rejection=reason)
+            return
+        self.environment = loaded
+        self.publish(
+            environment=None if loaded is None else loaded.environment.name,
+            environment_version=self._status["environment_version"] + 1,
+        )
 
     def get_config(self, timeout: float = 1.0) -> dict | None:
         return self.config.to_json() if self.answers_config else None
@@ -484,6 +506,25 @@ def test_joint_jog_index_out_of_range_is_422(api, fake):
     assert "out of range" in r.json()["message"]
 
 
+@pytest.mark.parametrize(
+    ("velocity", "says"),
+    [
+        ({"-1": 0.2}, "joint index '-1'"),
+        ({"x": 0.2}, "joint index 'x'"),
+        (0.2, "a list of velocities, one per joint, or an object"),
+        ("fast", "a list of velocities, one per joint, or an object"),
+    ],
+)
+def test_a_malformed_joint_jog_says_what_is_wrong_with_the_form_given(api, fake, velocity, says):
+    """One error about the form the client sent, not both forms' errors (a plain union's)."""
+    r = api.post("/api/v1/jog/joints", json={"velocity": velocity}, headers=AUTH)
+    assert r.status_code == 422
+    detail = r.json()["detail"]
+    assert len(detail) == 1, detail
+    assert says in r.json()["message"]
+    assert fake.sent("joints") == []
+
+
 # --- stop, enable, lease ------------------------------------------------------------------------
 
 
@@ -627,7 +668,7 @@ def test_websocket_accepts_the_bearer_subprotocol_and_streams_state(api, fake):
     ) as ws:
         assert ws.accepted_subprotocol == "cram.v1"
         hello = ws.receive_json()
-        assert hello["type"] == "hello" and hello["heartbeat_timeout_s"] == 0.2
+        assert hello["type"] == "hello" and hello["heartbeat_timeout_s"] == HEARTBEAT_TIMEOUT_S
         state = ws.receive_json()
         assert state["type"] == "state" and state["state"]["code"] == "IDLE"
 

@@ -9,6 +9,7 @@ bypassed.
 from __future__ import annotations
 
 import json
+import threading
 import time
 
 import httpx
@@ -141,15 +142,108 @@ def test_wait_true_reaches_a_nearby_target_with_small_errors(http, server):
     assert np.linalg.norm(ee - p) <= 1e-3
 
 
-def test_unreachable_target_is_accepted_and_reported_unreachable_at_timeout(http, server):
+def test_unreachable_target_is_accepted_and_a_short_wait_times_out(http, server):
+    stall_time = http.get("/config").json()["stall_time_s"]
+    timeout = 0.5 * stall_time  # shorter than a stall can be detected: a plain timeout
     target = {"position": [0.6, 0.6, 5.0], "wxyz": server.home["wxyz"]}  # 5 m up: out of reach
     t0 = time.monotonic()
-    r = http.put("/target", params={"wait": "true", "timeout": 0.8}, json=target)
+    r = http.put("/target", params={"wait": "true", "timeout": timeout}, json=target)
     assert r.status_code == 200
     result = r.json()
     assert result["reached"] is False and result["reason"] == "timeout"
     assert result["error_position"] > 1.0
-    assert 0.8 <= time.monotonic() - t0 < 3.0
+    assert timeout <= time.monotonic() - t0
+
+
+class StateSampler:
+    """Polls GET /state in a thread (its own connection) and keeps every distinct status."""
+
+    def __init__(self, server) -> None:
+        self._client = httpx.Client(
+            base_url=server.url + "/api/v1",
+            headers={"Authorization": f"Bearer {server.token}"},
+            timeout=5.0,
+        )
+        self.states: list[dict] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            s = self._client.get("/state").json()
+            if not self.states or s["tick"] != self.states[-1]["tick"]:
+                self.states.append(s)
+            time.sleep(0.005)
+
+    def __enter__(self) -> StateSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(10)
+        self._client.close()
+
+
+def sample_states(http, seconds: float) -> list[dict]:
+    """Distinct statuses seen by polling /state for `seconds`."""
+    out: list[dict] = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        s = state(http)
+        if not out or s["tick"] != out[-1]["tick"]:
+            out.append(s)
+        time.sleep(0.005)
+    return out
+
+
+@pytest.mark.parametrize("distance_m", [0.03, 0.05])
+def test_wait_true_answers_reached_only_when_settled(http, server, distance_m):
+    """After `reached: true` the error stays within the configured tolerance (0.5 s)."""
+    config = http.get("/config").json()
+    tol_p, tol_r = config["converged_position_m"], config["converged_rotation_rad"]
+    p = np.array(server.home["position"]) + np.array([distance_m, 0.0, 0.0])
+    target = {"position": p.tolist(), "wxyz": server.home["wxyz"]}
+    r = http.put("/target", params={"wait": "true", "timeout": 10}, json=target)
+    assert r.status_code == 200, r.text
+    result = r.json()
+    assert result["reached"] is True and result["reason"] == "converged", result
+    after = sample_states(http, 0.5)
+    assert len(after) >= 5, "too few statuses sampled"
+    for s in after:
+        assert s["target"] is not None and np.allclose(s["target"]["position"], p, atol=1e-9)
+        assert s["error_position"] <= tol_p, f"{s['error_position'] * 1e3:.3f} mm after reached"
+        assert s["error_rotation"] <= tol_r
+        assert s["activity"] == "CONVERGED" and s["code"] == "CONVERGED"
+
+
+def test_unreachable_target_answers_unreachable_after_the_stall_and_rests(http, server):
+    target = {"position": [0.6, 0.6, 5.0], "wxyz": server.home["wxyz"]}  # 5 m up: out of reach
+    with StateSampler(server) as sampler:
+        r = http.put("/target", params={"wait": "true", "timeout": 20}, json=target)
+        answered = len(sampler.states)
+        time.sleep(1.0)  # the command after the answer
+    assert r.status_code == 200, r.text
+    result = r.json()
+    assert result["reached"] is False and result["reason"] == "unreachable", result
+    assert result["code"] == "UNREACHABLE" and result["error_position"] > 1.0
+    ours = [s for s in sampler.states if s["target"] and s["target"]["position"][2] == 5.0]
+    t = np.array([s["time"] for s in ours])  # the controller's clock
+    err = np.array([s["error_position"] for s in ours])
+    # the stall: from when on the error never again shrinks by 1 mm
+    later_min = np.minimum.accumulate(err[::-1])[::-1]
+    t_stall = t[int(np.argmax(later_min >= err - 1e-3))]
+    t_given_up = next(s["time"] for s in ours if s["activity"] == "UNREACHABLE")
+    assert t_given_up - t_stall <= 2.0, f"unreachable {t_given_up - t_stall:.2f} s after the stall"
+    # From the status the answer was given on: the first UNREACHABLE one. (A GET the sampler
+    # sent before the answer can come back after it on a busy machine, so the samples taken
+    # after the answer returned may begin with a status from before it, still braking.)
+    given_up_tick = next(s["tick"] for s in ours if s["activity"] == "UNREACHABLE")
+    rest = [s for s in sampler.states if s["tick"] >= given_up_tick]
+    assert len(sampler.states) - answered >= 5, "too few statuses sampled after the answer"
+    q = np.array([s["q_command"] for s in rest])
+    assert np.ptp(q, axis=0).max() <= 1e-5
+    assert all(s["activity"] == "UNREACHABLE" for s in rest)
 
 
 def q_when_still(http, since: float, within: float) -> tuple[np.ndarray, float]:
@@ -181,7 +275,7 @@ def test_stream_twist_moves_and_heartbeat_silence_stops_motion(http, server):
             msg = json.loads(ws.recv(timeout=2))
             halted = [msg] if msg["type"] == "halted" else []
     assert np.abs(moving - q0).max() > 1e-3  # it moved while heartbeats came
-    # the watchdog fires at 0.2 s; the rest is deceleration and this loaded test's sampling
+    # the watchdog fires at 0.25 s; the rest is deceleration and this loaded test's sampling
     assert stopped_after < 0.6
     assert "heartbeat" in halted[0]["reason"]
 

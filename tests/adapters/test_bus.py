@@ -93,19 +93,28 @@ def exchange(server_session, drive_session) -> None:
         server.on_state(states)
         publish_until_received(lambda: server.publish_command(Q, ZERO, Flags.ENABLED), commands)
         publish_until_received(lambda: drive.publish_state(Q, ZERO, Flags.ENABLED, 1), states)
-        time.sleep(0.05)
-        n_before = len(commands.snapshot())
-        sent = {}
-        for i in range(20):  # at 500 Hz, like a control loop
-            sent[server.publish_command(Q + 0.01 * i, ZERO + i, Flags.ENABLED)] = i
-            time.sleep(0.002)
-        assert list(sent) == list(range(min(sent), min(sent) + 20))  # seq +1 per message
-        wait_until(lambda: len(commands.snapshot()) >= n_before + 20, timeout=2)
-        got = commands.snapshot()[n_before:]
-        # DROP may lose a few on a heavily loaded machine, never reorder or corrupt
-        assert len(got) >= 15, f"{len(got)} of 20 arrived"
-        seqs = [c.seq for c in got]
-        assert seqs == sorted(set(seqs)) and set(seqs) <= set(sent)
+        # lock-step: each command is sent once the one before it has arrived, so that no
+        # queue ever holds more than one. Commands go with CongestionControl.DROP (the newest
+        # wins, by design): under a loaded CI machine a burst of them can be dropped by a
+        # stalled hop (the router's queue to the drive), which is the policy, not a fault;
+        # one message into an empty queue is never dropped, so here every one must arrive,
+        # once, in the order sent (the wait bounds the test, it times nothing)
+        first = None
+        sent: dict[int, int] = {}
+
+        def received():
+            return [c for c in commands.snapshot() if first is not None and c.seq >= first]
+
+        for i in range(20):
+            seq = server.publish_command(Q + 0.01 * i, ZERO + i, Flags.ENABLED)
+            first = seq if first is None else first
+            sent[seq] = i
+            assert wait_until(lambda n=i + 1: len(received()) >= n, timeout=10), (
+                f"command {i} (seq {seq}) did not arrive: {len(received())} of {i + 1}"
+            )
+        assert list(sent) == list(range(first, first + 20))  # seq +1 per message
+        got = received()
+        assert [c.seq for c in got] == list(sent), f"{len(got)} of 20 arrived"
         for c in got:
             i = sent[c.seq]
             assert isinstance(c, wire.JointCommand) and c.flags == Flags.ENABLED
@@ -194,14 +203,58 @@ def test_callback_errors_do_not_break_the_subscriber(peer_pair):
         assert wait_until(lambda: len(good.snapshot()) > n)
 
 
-def test_publishing_never_waits_for_subscribers(peer_pair):
-    server_session, _ = peer_pair
-    with JointBus(server_session, "t5", N) as server:
-        t0 = time.perf_counter()
-        for _ in range(2000):
-            server.publish_command(Q, ZERO, Flags.ENABLED)
-        elapsed = time.perf_counter() - t0
-    assert elapsed < 1.0, f"2000 puts took {elapsed:.3f} s"
+def test_publishing_never_waits_for_subscribers():
+    """A drive-side subscriber whose callback hangs: `publish_command` keeps returning.
+
+    The callback blocks (until the test releases it) in the drive session's receive thread,
+    so nothing reads the link any more; with `CongestionControl.BLOCK` on the publisher, the
+    puts would fill the link's queues (about 19 000 commands here) and then wait for the hung
+    peer. Zenoh gives up waiting and closes such a link after `block.wait_before_close`
+    (5 s by default), which would let a blocking publisher finish; the server's session gets
+    a minute, longer than the test waits. The publishing thread must finish all its puts while
+    the subscriber is still hung. Catches a publisher declared with BLOCK (or any other wait
+    on the subscriber in `publish_command`).
+    """
+    endpoint = free_endpoint()
+    config = build_config("peer", [endpoint], [])
+    config.insert_json5(
+        "transport/link/tx/queue/congestion_control/block/wait_before_close", "60000000"
+    )  # [µs]
+    hung, release = threading.Event(), threading.Event()
+
+    def hang(command) -> None:
+        hung.set()
+        release.wait(60)
+
+    count = 100_000  # ~23 MB of commands: several times what the link's queues hold
+    with (
+        zenoh.open(config) as server_session,
+        open_session("peer", [], [endpoint], lease_ms=500) as drive_session,
+        JointBus(server_session, "t5", N) as server,
+        JointBus(drive_session, "t5", N) as drive,
+    ):
+        drive.on_command(hang)
+        try:
+            deadline = time.monotonic() + 5.0
+            while not hung.wait(0.01):  # subscriptions propagate asynchronously
+                assert time.monotonic() < deadline, "no message got through"
+                server.publish_command(Q, ZERO, Flags.ENABLED)
+            sent: list[int] = []
+
+            def publish_all() -> None:
+                for _ in range(count):
+                    sent.append(server.publish_command(Q, ZERO, Flags.ENABLED))
+
+            publisher = threading.Thread(target=publish_all, daemon=True)
+            publisher.start()
+            # No speed limit here: a waiting put would wait for as long as the subscriber
+            # hangs, i.e. until `release` below; the join bounds the test, not the speed.
+            publisher.join(30)
+            assert not release.is_set() and hung.is_set()  # the subscriber was hung throughout
+            assert not publisher.is_alive(), f"publish_command waited: {len(sent)} of {count}"
+            assert sent == list(range(sent[0], sent[0] + count))
+        finally:
+            release.set()
 
 
 def test_publish_checks_n(peer_pair):

@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -31,13 +32,14 @@ from cram_teleop.app.replay import replay_recording
 from cram_teleop.control.config import ControllerConfig
 from cram_teleop.control.controller import Controller, Event, EventKind, MeasuredState, TickInputs
 from cram_teleop.control.loop import ControlLoop
+from cram_teleop.core.configurations import cram_configurations
 from cram_teleop.core.drive_model import DriveModel
 from cram_teleop.core.inputs import JointJog, PoseTarget, TwistJog, parse_pose
 from cram_teleop.core.robot import load_robot
 from cram_teleop.core.transforms import matrix_to_wxyz
 
 ROBOT = load_robot()
-HOME = np.array([0.65, 0.51, -0.54, -0.3, 0.67, -0.84, 0.74, -0.89, 0.01, -0.54, -0.3, 0.34])
+HOME = np.array(cram_configurations().q("research_home"))
 SRC = Path(__file__).resolve().parents[2] / "server"
 TARGET_TICK = 180  # the controller enables after 0.3 s of steady drive state (tick ~151)
 
@@ -54,8 +56,12 @@ class _Sink:
         pass
 
 
-def record_session(path: Path, ticks: int, *, events_at: dict | None = None, **rec_kw):
-    """A loop with a simulated clock closing on the drive model, recorded to `path`."""
+def record_session(
+    path: Path, ticks: int, *, events_at: dict | None = None, after_tick=None, **rec_kw
+):
+    """A loop with a simulated clock closing on the drive model, recorded to `path`.
+
+    `after_tick(k, recorder)`, if given, is called after every tick k."""
     config = ControllerConfig.from_robot(ROBOT)
     ctrl = Controller(ROBOT, config, HOME)
     clock = {"t": 0.0}
@@ -70,6 +76,7 @@ def record_session(path: Path, ticks: int, *, events_at: dict | None = None, **r
         **rec_kw,
     ).start()
     loop.add_tick_hook(recorder.on_tick)
+    loop.add_transition_sink(recorder.on_transition)
     drive = DriveModel(ROBOT.limits, HOME)
     T = ROBOT.fk(HOME)
     target = parse_pose(T[:3, 3] + [0.05, -0.03, 0.02], matrix_to_wxyz(T[:3, :3]))
@@ -84,6 +91,8 @@ def record_session(path: Path, ticks: int, *, events_at: dict | None = None, **r
         cmd, _ = loop.step_once()
         s = drive.step(config.dt, cmd.position, enabled=cmd.enabled, stop=cmd.stop_latched)
         loop.submit_measured(s.position, k)
+        if after_tick is not None:
+            after_tick(k, recorder)
     recorder.close()
     return recorder
 
@@ -166,29 +175,86 @@ def test_a_recorded_session_reads_back_complete(tmp_path):
     assert rec.ticks[0].status["error_position"] is None  # NaN when not tracking -> null
 
 
-def test_every_message_is_strict_json_with_a_json_schema(tmp_path):
+PROTOBUF_TOPICS = {rec_mod.TOPICS["tick"], rec_mod.TOPICS["status"]}
+
+
+def _protobuf_class(schema):
+    """The message class google.protobuf builds from a file's FileDescriptorSet (what
+    Foxglove decodes with)."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    pool = descriptor_pool.DescriptorPool()
+    for fd in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+        pool.Add(fd)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+
+
+@pytest.mark.parametrize("encoding", ["protobuf", "json"])
+def test_every_message_decodes_with_the_schema_in_the_file(tmp_path, encoding):
+    """Format 3 (protobuf): ticks and statuses are protobuf that google.protobuf decodes with
+    the file's descriptor set, the rest strict JSON with a JSON Schema; format 2: all JSON."""
     from mcap.reader import make_reader
 
     path = tmp_path / "s.mcap"
-    record_session(path, 30)
+    record_session(path, 30, encoding=encoding)
+    binary = PROTOBUF_TOPICS if encoding == "protobuf" else set()
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
         topics = {c.topic for c in summary.channels.values()}
-        assert topics == set(rec_mod.TOPICS.values())
-        for schema in summary.schemas.values():
-            assert schema.encoding == "jsonschema"
-            assert _strict_json(schema.data)["type"] == "object"
+        tf = {"/tf"} if encoding == "protobuf" else set()
+        assert topics == set(rec_mod.TOPICS.values()) | tf
+        classes = {}
         for channel in summary.channels.values():
-            assert channel.message_encoding == "json"
+            schema = summary.schemas[channel.schema_id]
+            if channel.topic in tf:
+                assert schema.name == "foxglove.FrameTransforms"
+                classes[channel.id] = _protobuf_class(schema)
+            elif channel.topic in binary:
+                assert (channel.message_encoding, schema.encoding) == ("protobuf", "protobuf")
+                classes[channel.id] = _protobuf_class(schema)
+            else:
+                assert (channel.message_encoding, schema.encoding) == ("json", "jsonschema")
+                assert _strict_json(schema.data)["type"] == "object"
         counts: dict[str, int] = {}
         for _, channel, message in reader.iter_messages():
-            _strict_json(message.data)
+            if channel.id in classes:
+                decoded = classes[channel.id].FromString(message.data)
+                if channel.topic in tf:
+                    assert decoded.transforms
+                else:
+                    assert decoded.tick == message.sequence
+            else:
+                _strict_json(message.data)
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
     topics = rec_mod.TOPICS
-    assert counts[topics["tick"]] == 30 and counts[topics["status"]] == 30
+    assert counts[topics["tick"]] == 30
+    if encoding == "json":
+        assert counts[topics["status"]] == 30
+    else:  # every 10th tick, and the first; the flags do not change in 30 ticks
+        assert counts[topics["status"]] == 1 + 3
     assert counts[topics["session"]] == 1 and counts[topics["config"]] == 1
     assert counts[topics["recorder"]] >= 1  # periodic writer statistics, then the final ones
+
+
+@pytest.mark.parametrize("encoding", ["protobuf", "json"])
+def test_both_formats_replay_bit_exact(tmp_path, encoding):
+    """Format 3 writes a status every 10th tick and at every change of the flags; format 2
+    (JSON) every tick; both replay bit for bit, every tick's inputs and command recorded."""
+    path = tmp_path / "s.mcap"
+    record_session(path, 400, encoding=encoding)
+    rec = read_recording(path)
+    assert rec.session["format_version"] == {"protobuf": 3, "json": 2}[encoding]
+    assert [t.tick for t in rec.ticks] == list(range(1, 401))
+    with_status = [t.tick for t in rec.ticks if t.status is not None]
+    if encoding == "json":
+        assert with_status == list(range(1, 401))
+    else:
+        assert set(range(10, 401, 10)) | {1} <= set(with_status) < set(range(1, 401))
+        enabled_at = next(t.tick for t in rec.ticks[1:] if t.command["enabled"])
+        assert enabled_at in with_status  # the change is in the file at its tick
+    report = replay_recording(rec)
+    assert report.bit_exact and report.ticks == 400 and report.code_mismatches == 0
 
 
 def test_a_config_change_is_recorded_and_replayed(tmp_path):
@@ -204,33 +270,95 @@ def test_a_config_change_is_recorded_and_replayed(tmp_path):
     assert report.bit_exact and report.config_changes == 1 and not report.warnings
 
 
+def test_safety_transitions_are_recorded_with_their_reasons(tmp_path):
+    path = tmp_path / "s.mcap"
+    stop = Event(EventKind.STOP, reason="operator stop", source="op")
+    record_session(path, 260, events_at={200: [stop], 230: [Event(EventKind.ENABLE, source="op")]})
+    rec = read_recording(path)
+    kinds = [(e["kind"], e["tick"], e["source"]) for e in rec.events]
+    # a status is written at every change of the flags, so the enabling tick has one
+    enabled_at = next(t.tick for t in rec.ticks if t.status and t.status["enabled"])
+    assert kinds == [
+        ("drive_back", 1, ""),
+        ("enable", enabled_at, ""),
+        ("stop", 200, "op"),
+        ("enable", 230, "op"),
+    ]
+    assert rec.events[2]["reason"] == "operator stop"
+    assert rec.session["start_stopped"] is False
+    assert replay_recording(rec).bit_exact
+
+
+def test_a_recording_without_events_still_reads_and_replays(tmp_path, monkeypatch):
+    """Files written before `/cram/event` and `start_stopped` existed."""
+    monkeypatch.delitem(rec_mod.TOPICS, "event")
+    path = tmp_path / "old.mcap"
+    record_session(path, 200)
+    monkeypatch.undo()
+    rec = read_recording(path)
+    assert rec.events == [] and len(rec.ticks) == 200
+    rec.session.pop("start_stopped")
+    assert replay_recording(rec).bit_exact
+
+
 def test_on_tick_never_blocks_and_counts_what_it_drops(tmp_path, monkeypatch):
-    """A writer stuck on a slow disk: the loop's hook still returns at once, and the ticks it
-    cannot queue are counted and reported in the file."""
+    """A writer stuck on a hung disk: the loop's hook still returns, and the ticks it cannot
+    queue are counted and reported in the file.
+
+    The writer blocks in its first tick until the test releases it; the 199 ticks after it
+    go into the 8-slot queue or are dropped, so exactly 199 - 8 are dropped. The ticks run in
+    a thread of their own: a hook that waited for the writer would wait until the release,
+    which comes only after the join (the join bounds the test, it times nothing). Catches an
+    `on_tick` that blocks when the queue is full, or that loses or double-counts ticks.
+    """
     config = ControllerConfig.from_robot(ROBOT)
     ctrl = Controller(ROBOT, config, HOME)
     path = tmp_path / "slow.mcap"
-    recorder = SessionRecorder(path, ctrl, robot_info(ROBOT, None, None), queue_ticks=8)
+    queue_ticks = 8
+    recorder = SessionRecorder(path, ctrl, robot_info(ROBOT, None, None), queue_ticks=queue_ticks)
     real_write = recorder._write_item
+    stuck, release = threading.Event(), threading.Event()
 
-    def slow_write(item):
-        time.sleep(0.02)
+    def hung_write(item):
+        stuck.set()
+        release.wait(30)
         real_write(item)
 
-    monkeypatch.setattr(recorder, "_write_item", slow_write)
+    monkeypatch.setattr(recorder, "_write_item", hung_write)
     recorder.start()
-    worst = 0.0
-    for k in range(1, 201):
+
+    def tick(k: int) -> None:
         cmd, status = ctrl.tick(
             k * config.dt, TickInputs(measured=MeasuredState(HOME, k, k * config.dt))
         )
-        t0 = time.perf_counter()
         recorder.on_tick(cmd, status, TickInputs())
-        worst = max(worst, time.perf_counter() - t0)
+
+    ticks = 200
+    try:
+        tick(1)
+        assert stuck.wait(10), "the writer never took the first tick"
+        loop = threading.Thread(target=lambda: [tick(k) for k in range(2, ticks + 1)])
+        loop.start()
+        loop.join(20)
+        assert not release.is_set()  # the writer was hung for the whole loop
+        assert not loop.is_alive(), "on_tick waited for the hung writer"
+        assert recorder.dropped_ticks == ticks - 1 - queue_ticks
+    finally:
+        release.set()
+
+    def written(n: int) -> None:
+        deadline = time.monotonic() + 10.0
+        while recorder.written_ticks < n and time.monotonic() < deadline:
+            time.sleep(0.005)
+
+    written(1 + queue_ticks)
+    after = 10  # written once the disk is back: the dropped ticks become a gap in the file
+    for k in range(1, after + 1):
+        tick(ticks + k)
+        written(1 + queue_ticks + k)  # one at a time: none of these is dropped
     recorder.close()
-    assert worst < 0.005  # the 20 ms writes never reach the loop
-    assert recorder.dropped_ticks > 150
-    assert recorder.written_ticks + recorder.dropped_ticks == 200
+    assert recorder.dropped_ticks == ticks - 1 - queue_ticks
+    assert recorder.written_ticks == 1 + queue_ticks + after
     rec = read_recording(path)
     assert rec.stats["dropped_ticks"] == recorder.dropped_ticks
     assert len(rec.ticks) == recorder.written_ticks
@@ -333,3 +461,111 @@ def test_status_json_has_no_non_finite_numbers():
     d = rec_mod.status_to_json(status)
     assert d["error_position"] is None and d["error_rotation"] is None
     json.dumps(d, allow_nan=False)
+
+
+# --- disk caps -----------------------------------------------------------------------------
+
+
+def test_a_full_file_is_closed_and_the_session_goes_on_in_the_next(tmp_path):
+    """Rotation at max_file_bytes: every part is a complete, readable recording that starts
+    with the session and the configuration, and together they hold every tick once."""
+    max_file, chunk = 60_000, 8 * 1024
+    ticks = 900
+    recorder = record_session(
+        tmp_path / "session-20260101-000000.mcap",
+        ticks,
+        max_file_bytes=max_file,
+        chunk_bytes=chunk,
+    )
+    paths = recorder.paths
+    assert len(paths) >= 3, [p.stat().st_size for p in paths]
+    assert sorted(tmp_path.glob("*.mcap")) == sorted(paths)
+    seen = []
+    for k, path in enumerate(paths):
+        size = path.stat().st_size
+        if k < len(paths) - 1:
+            # closed once past the cap: at most one more chunk and the summary beyond it
+            assert max_file <= size <= max_file + chunk + 32 * 1024, size
+        rec = read_recording(path)
+        assert rec.session["format"] == rec_mod.FORMAT
+        assert rec.configs and rec.configs[0]["config"] == recorder._controller.config.to_json()
+        if k:
+            assert rec.session["part"] == k + 1 and rec.session["previous"] == paths[k - 1].name
+            prev_last = read_recording(paths[k - 1]).ticks[-1]
+            assert rec.session["q_initial"] == prev_last.command["position"]
+        seen += [t.tick for t in rec.ticks]
+    assert seen == list(range(1, ticks + 1))
+
+
+def test_the_writer_index_is_bounded_by_max_file_chunks(tmp_path):
+    """The MCAP writer keeps an index entry (about 600 bytes) per chunk of the open file until
+    the file is closed, and the recorder closes a chunk at every flush (4 a second), so one
+    long file grew the controller by 2 KB/s. Count-based: past a warm-up, 1500 more ticks
+    (about as many chunks) leave at most `cap` chunks' worth of writer memory behind, and
+    every closed part has at most `cap` chunks (its summary says)."""
+    import tracemalloc
+
+    from mcap.reader import make_reader
+
+    cap, warmup, ticks = 40, 300, 1800
+    held = {}
+
+    def drained(k: int, recorder: SessionRecorder) -> None:
+        if k not in (warmup, ticks):
+            return
+        while recorder.written_ticks < k:  # the writer thread has written tick k
+            time.sleep(0.001)
+        snap = tracemalloc.take_snapshot().filter_traces(
+            (tracemalloc.Filter(True, "*/mcap/writer.py", all_frames=True),)
+        )
+        held[k] = sum(stat.size for stat in snap.statistics("filename"))
+
+    tracemalloc.start(12)
+    try:
+        recorder = record_session(
+            tmp_path / "session-20260101-000000.mcap",
+            ticks,
+            after_tick=drained,
+            chunk_bytes=512,  # a chunk every tick or two: at least 20 files of `cap` chunks
+            max_file_chunks=cap,
+        )
+    finally:
+        tracemalloc.stop()
+    chunks = []
+    for path in recorder.paths[:-1]:
+        with open(path, "rb") as f:
+            chunks.append(make_reader(f).get_summary().statistics.chunk_count)
+    grown = held[ticks] - held[warmup]
+    assert grown <= cap * 2048, f"{grown / (ticks - warmup):.0f} bytes per tick"
+    # checked after each tick, whose two messages can each close a chunk, after a flush may
+    # have closed one; plus the chunk of the final statistics
+    assert len(chunks) >= 20 and max(chunks) <= cap + 3, chunks
+
+
+def test_old_recordings_beyond_the_total_cap_are_deleted_oldest_first(tmp_path):
+    old = []
+    for k in range(6):  # 6 x 40 kB of older sessions, oldest first
+        p = tmp_path / f"session-2025010{k}-000000.mcap"
+        p.write_bytes(b"x" * 40_000)
+        os.utime(p, (1_000_000 + k, 1_000_000 + k))
+        old.append(p)
+    other = tmp_path / "notes.txt"
+    other.write_bytes(b"y" * 100_000)  # not a recording: never touched
+    max_file, max_total = 50_000, 200_000
+    recorder = record_session(
+        tmp_path / "session-20260101-000000.mcap",
+        200,
+        max_file_bytes=max_file,
+        max_total_bytes=max_total,
+    )
+    left = sorted(p for p in tmp_path.glob("session-*.mcap") if p not in recorder.paths)
+    # room was made for a whole new file: the others take at most max_total - max_file
+    assert sum(p.stat().st_size for p in left) <= max_total - max_file
+    assert left == old[-len(left) :] and len(left) == 3  # the newest kept, the oldest gone
+    assert other.exists() and all(p.exists() for p in recorder.paths)
+
+
+def test_caps_must_be_consistent(tmp_path):
+    ctrl = Controller(ROBOT, ControllerConfig.from_robot(ROBOT), HOME)
+    with pytest.raises(ValueError, match="max_total_bytes"):
+        SessionRecorder(tmp_path / "a.mcap", ctrl, {}, max_file_bytes=2_000, max_total_bytes=1_000)

@@ -24,7 +24,12 @@ from cram_teleop.adapters.scene import (
     panel,
     source_of,
 )
-from cram_teleop.adapters.scene.server import ELLIPSOID_DISPLAY_S, ELLIPSOID_MIN_RADIUS_M
+from cram_teleop.adapters.scene.scene_view import (
+    DRAW_DEADBAND,
+    ELLIPSOID_DISPLAY_S,
+    ELLIPSOID_MIN_RADIUS_M,
+)
+from cram_teleop.adapters.scene.server import SCENE_RATE_HZ
 from cram_teleop.control.lease import ControlLease
 from cram_teleop.core import measures
 from cram_teleop.core.ellipsoid import velocity_ellipsoid
@@ -167,12 +172,12 @@ def test_a_second_client_cannot_move_the_target_while_the_first_drags(
     # b's gizmo snaps back to the target
     assert wait_until(lambda: np.allclose(scene.gizmo_pose(idb)[0], target["position"]))
     # b's buttons are ignored too, except STOP
-    b.gui(scene._home_button, True)
-    b.gui(scene._stop_button, True)
+    b.gui(scene._inputs.home_button, True)
+    b.gui(scene._inputs.stop_button, True)
     assert scene_fake_port.wait_call("stop", lambda c: c[1] == source_of(idb))
     assert [c for c in scene_fake_port.of("send_target") if c[2] == source_of(idb)] == []
     # the panel says who holds it
-    assert wait_until(lambda: source_of(ida) in scene._lease_md.content)
+    assert wait_until(lambda: source_of(ida) in scene._inputs.lease_md.content)
 
 
 def test_the_lease_lapses_after_the_drag_ends_then_another_client_may_drag(
@@ -197,17 +202,17 @@ def test_take_control_holds_the_lease_until_release(
 ):
     a, b = connected(scene, scene_raw_client, 2)
     ida, idb = client_id(a), client_id(b)
-    a.gui(scene._take_button, True)
+    a.gui(scene._inputs.take_button, True)
     assert wait_until(lambda: scene_lease.holder(time.monotonic()) == source_of(ida))
     assert scene_lease.info(time.monotonic()).expires_at is None
-    b.gui(scene._take_button, True)
-    b.gui(scene._enable_button, True)
+    b.gui(scene._inputs.take_button, True)
+    b.gui(scene._inputs.enable_button, True)
     time.sleep(0.3)
     assert scene_lease.holder(time.monotonic()) == source_of(ida)
     assert scene_fake_port.of("enable") == []
-    a.gui(scene._release_button, True)
+    a.gui(scene._inputs.release_button, True)
     assert wait_until(lambda: scene_lease.holder(time.monotonic()) is None)
-    b.gui(scene._enable_button, True)
+    b.gui(scene._inputs.enable_button, True)
     assert scene_fake_port.wait_call("enable", lambda c: c[1] == source_of(idb))
 
 
@@ -237,12 +242,12 @@ def test_buttons_send_targets_presets_from_forward_kinematics(
 ):
     (a,) = connected(scene, scene_raw_client)
     robot = load_robot()
-    a.gui(scene._presets_group, "Straight (singular)")
+    a.gui(scene._inputs.presets_group, "Straight (singular)")
     call = scene_fake_port.wait_call("send_target")
     T = robot.fk(np.array(PRESETS["Straight (singular)"]))
     np.testing.assert_allclose(call[1]["position"], T[:3, 3], atol=1e-12)
     assert PRESETS["Straight (singular)"] == STRAIGHT_Q == (0.65,) + (0.0,) * 11
-    a.gui(scene._here_button, True)
+    a.gui(scene._inputs.here_button, True)
     ee = scene_fake_port.status["ee"]
     assert scene_fake_port.wait_call("send_target", lambda c: c[1]["position"] == ee["position"])
 
@@ -255,33 +260,37 @@ def test_settings_go_through_configure_and_non_finite_values_are_refused(
 ):
     (a,) = connected(scene, scene_raw_client)
     src = source_of(client_id(a))
-    a.gui(scene._in_lambda, 0.05)
+    a.gui(scene._tuning.fields["lambda_max"].handle, 0.05)
     assert scene_fake_port.wait_call("configure", lambda c: c[1] == {"lambda_max": 0.05})
-    a.gui(scene._in_dead_zone, 30.0)
+    a.gui(scene._tuning.fields["dead_zone"].handle, 30.0)
     call = scene_fake_port.wait_call("configure", lambda c: "dead_zone" in c[1])
     assert call[1]["dead_zone"] == pytest.approx(math.radians(30.0)) and call[2] == src
-    a.gui(scene._in_damping, "whim")
+    a.gui(scene._tuning.fields["damping"].handle, "whim")
     assert scene_fake_port.wait_call("configure", lambda c: c[1] == {"damping": "whim"})
-    a.gui(scene._peg_button, True)
+    a.gui(scene._tuning.shortcuts["peg_in_hole"].button, True)
     assert scene_fake_port.wait_call("configure", lambda c: c[1] == {"W": [1.0, 1.0, 10.0]})
-    a.gui(scene._in_threshold, NAN)
+    a.gui(scene._tuning.fields["threshold"].handle, NAN)
     rejected = scene_fake_port.wait_call("report_rejected")
     assert rejected is not None and "threshold" in rejected[1]
     assert not [c for c in scene_fake_port.of("configure") if "threshold" in c[1]]
     # the panel is re-synced to the controller's configuration afterwards
-    assert wait_until(lambda: scene._in_lambda.value == pytest.approx(0.02), 3.0)
+    assert wait_until(
+        lambda: scene._tuning.fields["lambda_max"].handle.value == pytest.approx(0.02), 3.0
+    )
 
 
 def test_a_non_holder_cannot_change_settings_and_its_change_is_reverted(
     scene, scene_fake_port, scene_lease, scene_raw_client
 ):
     a, b = connected(scene, scene_raw_client, 2)
-    a.gui(scene._take_button, True)
+    a.gui(scene._inputs.take_button, True)
     assert wait_until(lambda: scene_lease.holder(time.monotonic()) == source_of(client_id(a)))
-    b.gui(scene._in_alpha, 3.0)
+    b.gui(scene._tuning.fields["null_space_rate"].handle, 3.0)
     time.sleep(0.2)
     assert scene_fake_port.of("configure") == []
-    assert wait_until(lambda: scene._in_alpha.value == pytest.approx(0.5), 3.0)
+    assert wait_until(
+        lambda: scene._tuning.fields["null_space_rate"].handle.value == pytest.approx(0.5), 3.0
+    )
 
 
 # --- what is drawn ------------------------------------------------------------------------------
@@ -297,8 +306,12 @@ def test_the_ellipsoid_follows_the_commanded_configuration(
     _, J = robot.kinematics(q)
     e = velocity_ellipsoid(measures.jacobian_block(J, robot.is_revolute))
     want = np.maximum(e.radii * ELLIPSOID_DISPLAY_S, ELLIPSOID_MIN_RADIUS_M)
-    assert wait_until(lambda: np.allclose(scene._ell_velocity.scale, want, rtol=1e-3))
-    assert wait_until(lambda: not scene._ell_short.visible)  # Δ_H = 0.21 > 1.5 H_0
+    # the scene sends a scale again only when it moved by more than DRAW_DEADBAND, so the
+    # drawn radii are within it of the exact ones (the SVD's own error, ~1e-16 m, is far below)
+    assert wait_until(
+        lambda: np.max(np.abs(np.subtract(scene._view.ell_velocity.scale, want))) <= DRAW_DEADBAND
+    )
+    assert wait_until(lambda: not scene._view.ell_short.visible)  # Δ_H = 0.21 > 1.5 H_0
 
 
 def test_the_short_axis_shows_at_the_straight_singular_start(
@@ -306,10 +319,10 @@ def test_the_short_axis_shows_at_the_straight_singular_start(
 ):
     connected(scene, scene_raw_client)  # frames are drawn while someone watches
     scene_fake_port.push(scene_fake_port.make_status(STRAIGHT_Q))
-    assert wait_until(lambda: scene._ell_short.visible)
-    assert tuple(scene._ell_short.color) == (224, 49, 49)  # Δ_H = 0 <= H_0: red
+    assert wait_until(lambda: scene._view.ell_short.visible)
+    assert tuple(scene._view.ell_short.color) == (224, 49, 49)  # Δ_H = 0 <= H_0: red
     # the short axis of the straight arm is along z (the arm's own axis)
-    R = viser_rotation(scene._ell_frame.wxyz)
+    R = viser_rotation(scene._view.ell_frame.wxyz)
     assert abs(abs(R[:, 0] @ np.array([0.0, 0.0, 1.0])) - 1.0) < 1e-6
 
 
@@ -329,7 +342,7 @@ def test_the_ghost_shows_the_measured_configuration_and_turns_red_when_the_drive
     scene_fake_port.push(scene_fake_port.make_status(q, q_measured=qm))
     robot = load_robot()
     want = robot.frame_poses(qm, ["link_12"])["link_12"][:3, 3]
-    ghost, solid = scene._ghost_layer, scene._command_layer
+    ghost, solid = scene._view.ghost_layer, scene._view.command_layer
     assert wait_until(lambda: ghost._last_q is not None and np.allclose(ghost._last_q, qm))
     np.testing.assert_allclose(ghost.link_position("link_12"), want, atol=1e-12)
     assert np.linalg.norm(ghost.link_position("link_12") - solid.link_position("link_12")) > 0.1
@@ -340,25 +353,53 @@ def test_the_ghost_shows_the_measured_configuration_and_turns_red_when_the_drive
     assert wait_until(lambda: np.all(np.asarray(spheres.batched_colors) == (255, 90, 90)))
 
 
-def test_scene_updates_run_at_about_30_hz_from_the_scene_thread(
+def test_scene_frames_come_from_the_scene_thread_never_faster_than_its_rate(
     scene, scene_fake_port, scene_raw_client
 ):
+    """Frames run in the scene's own thread, paced by its absolute schedule, only when watched.
+
+    The schedule: frame k waits for `next_t`, then `next_t += period`, reset to `now` when it
+    fell behind by more than a period. So the next deadline is never earlier than one period
+    before the last frame's time, and any k + 1 consecutive frames span at least
+    (k - 2) periods, however late some of them were (a loaded machine makes frames late, never
+    early). Catches a scene drawing from the caller's (bus) thread, frames while nobody
+    watches, and a loop that runs faster than `rate_hz` (a burst, a shortened period). How
+    close to 30 Hz it keeps up is a speed: `bench/bench_rates.py` measures it.
+    """
     import threading
 
+    seen: list[tuple[float, threading.Thread]] = []
+    drawn_by: set[threading.Thread] = set()
+    frame, draw = scene._frame, scene._draw
+
+    def recording_frame(now: float) -> None:
+        seen.append((now, threading.current_thread()))
+        frame(now)
+
+    def recording_draw(st: dict, now: float) -> None:
+        drawn_by.add(threading.current_thread())
+        draw(st, now)
+
+    scene._frame, scene._draw = recording_frame, recording_draw  # looked up on every call
     f0 = scene.frames
-    time.sleep(0.5)
-    assert scene.frames == f0  # nobody watches: no scene work
+    assert wait_until(lambda: len(seen) >= 10)
+    assert scene.frames == f0  # nobody watches: ticks, but no scene work
     connected(scene, scene_raw_client)
-    f0 = scene.frames
-    time.sleep(1.0)
-    rate = scene.frames - f0
-    assert 15 <= rate <= 35
-    # a status listener call (a bus thread) only stores: it returns at once
-    t0 = time.perf_counter()
+    # a status listener call (a bus thread) only stores: it draws nothing itself
+    n_seen = len(seen)
     for _ in range(1000):
         scene._on_status(scene_fake_port.status)
-    assert time.perf_counter() - t0 < 0.05
-    assert scene._thread is not None and scene._thread is not threading.current_thread()
+    assert threading.current_thread() not in {t for _, t in seen} | drawn_by
+    f1 = scene.frames
+    assert wait_until(lambda: scene.frames >= f1 + 20 and len(seen) >= n_seen + 40)
+    times = np.array([now for now, _ in seen])
+    assert {t for _, t in seen} == drawn_by == {scene._thread}
+    assert scene._thread is not threading.current_thread()
+    period = 1.0 / SCENE_RATE_HZ  # the fixture's rate
+    slack = 1e-3  # Event.wait may wake a little before its timeout [s]
+    for k in (2, 5, 10, 30):
+        spans = times[k:] - times[:-k]
+        assert spans.min() >= (k - 2) * period - slack, (k, spans.min())
 
 
 def test_gauges_show_values_bars_and_the_status_code(scene_fake_port):

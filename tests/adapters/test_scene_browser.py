@@ -22,9 +22,11 @@ from PIL import Image
 from playwright.sync_api import TimeoutError as PlaywrightTimeout
 from playwright.sync_api import sync_playwright
 
-from cram_teleop.adapters.scene import PRESETS, SceneServer, source_of
-from cram_teleop.adapters.scene.server import GIZMO_SCALE_M
+from cram_teleop.adapters.scene import PRESETS, SceneServer, panel, source_of
+from cram_teleop.adapters.scene.inputs import GIZMO_SCALE_M
+from cram_teleop.control.config import LAMBDA_MAX_M2
 from cram_teleop.control.lease import ControlLease
+from cram_teleop.core.ik import IKParams
 from cram_teleop.core.robot import load_robot
 from cram_teleop.core.transforms import wxyz_to_matrix
 from cram_teleop.testing import CHROMIUM, free_port, launch_chromium
@@ -74,7 +76,8 @@ def scene_chromium(scene_playwright):
 def open_page(browser, scene: SceneServer):
     """A new page (own context) on the scene; returns (context, page, its viser client id).
 
-    If the WebGL canvas does not come up in time (seen rarely on the 2-core CI machine, while
+    Loaded means the WebGL canvas and the GUI panel are both visible. If they do not come up
+    in time (seen rarely on the 2-core CI machine, while
     another page renders in software), the page is loaded once more before giving up.
     """
     context = browser.new_context(viewport=VIEWPORT)
@@ -84,6 +87,12 @@ def open_page(browser, scene: SceneServer):
         page.goto(scene.url, timeout=PAGE_TIMEOUT_S * 1000)
         try:
             page.locator("canvas[data-engine]").wait_for(
+                state="visible", timeout=PAGE_TIMEOUT_S * 1000
+            )
+            # The panel arrives in its own messages after the canvas, and its first render
+            # queues behind software WebGL: on a loaded machine it took over 10 s once, and a
+            # test's first click then timed out. The page is loaded when both are there.
+            page.get_by_role("button", name="STOP", exact=True).wait_for(
                 state="visible", timeout=PAGE_TIMEOUT_S * 1000
             )
             break
@@ -293,13 +302,13 @@ def test_the_page_loads_and_the_canvas_renders_the_robot_and_changes_when_it_mov
     white = np.full_like(shown, 255)
     assert changed_fraction(shown, white) > 0.02, "the canvas is blank"
     # the robot is part of the picture: hiding the commanded layer changes it, and back
-    scene._command_layer.set_visible(False)
+    scene._view.command_layer.set_visible(False)
     try:
         assert canvas_changes(page, shown) > 0.002, "the robot is not drawn"
         wait_canvas_settled(page)
         hidden = canvas_image(page)
     finally:
-        scene._command_layer.set_visible(True)
+        scene._view.command_layer.set_visible(True)
     assert canvas_changes(page, hidden) > 0.002, "the robot did not come back"
     wait_canvas_settled(page)
     before = canvas_image(page)
@@ -402,3 +411,78 @@ def test_a_second_browser_cannot_move_the_target_while_the_first_holds_the_lease
         context_b.close()
         browser_b.close()
     assert set(PRESETS) >= {"Reach", "Side"}
+
+
+def lambda_max_in_force(client) -> float:
+    cfg = client.get_config(2.0)
+    assert cfg is not None, "the controller did not answer the configuration query"
+    return float(cfg["ik"]["lambda_max"])
+
+
+def test_settings_are_explained_at_the_field_confirmed_and_asked_about(scene_live, scene_page):
+    page, _ = scene_page
+    client = scene_live.client
+    default = IKParams().lambda_max
+    assert lambda_max_in_force(client) == pytest.approx(default)
+    click(page, page.get_by_role("tab", name="Tuning"))
+    field = page.get_by_label("λ_max [m²]")
+    try:
+        # refused: said at the field, in the operator's words, with the valid range
+        field.fill("-1")
+        refusal = page.get_by_text("maximum damping λ_max = -1 m² refused")
+        refusal.wait_for(timeout=10_000)
+        text = refusal.text_content()
+        assert f"Valid: 0 to {LAMBDA_MAX_M2:g}" in text and "IKParams" not in text
+        assert wait_until(lambda: float(field.input_value()) == pytest.approx(default), 5)
+        assert lambda_max_in_force(client) == pytest.approx(default)  # nothing was applied
+
+        # suspicious (25x the default, though valid): asked, not applied until confirmed
+        field.fill("0.5")
+        page.get_by_text("is 25× the default").wait_for(timeout=10_000)
+        assert not refusal.is_visible()  # the old rejection is gone from the field
+        time.sleep(0.5)
+        assert lambda_max_in_force(client) == pytest.approx(default)
+        click(page, page.get_by_role("button", name="Apply anyway", exact=True))
+        page.get_by_text("maximum damping λ_max set to 0.5 m²").wait_for(timeout=10_000)
+        assert lambda_max_in_force(client) == pytest.approx(0.5)
+
+        # an ordinary change is applied at once and confirmed
+        field.fill("0.03")
+        page.get_by_text("maximum damping λ_max set to 0.03 m²").wait_for(timeout=10_000)
+        assert lambda_max_in_force(client) == pytest.approx(0.03)
+    finally:
+        client.configure({"lambda_max": default}, "test")
+
+
+def test_an_old_rejection_clears_from_the_control_tab(scene_live, scene_page):
+    page, _ = scene_page
+    client = scene_live.client
+    click(page, page.get_by_role("tab", name="Control"))
+    client.report_rejected("a test input refused", "test")
+    line = page.get_by_text("last: a test input refused")
+    line.wait_for(timeout=10_000)
+    line.wait_for(state="hidden", timeout=(panel.FEEDBACK_SHOW_S + 10.0) * 1000)
+
+
+def test_the_velocity_ellipsoid_is_visible_at_the_default_zoom(scene_live, scene_page):
+    page, cid = scene_page
+    scene = scene_live.scene
+    go_to(scene_live, scene._home)  # the well-conditioned start pose
+    initial = scene.server.initial_camera
+    look_at = np.asarray(initial.look_at, dtype=float)
+    aim_camera(scene, cid, look_at, offset=np.asarray(initial.position, dtype=float) - look_at)
+    wait_canvas_settled(page)
+    shown = canvas_image(page)
+    scene._view.ell_velocity.visible = False
+    try:
+        assert canvas_changes(page, shown) > 0.0
+        wait_canvas_settled(page)
+        hidden = canvas_image(page)
+    finally:
+        scene._view.ell_velocity.visible = True
+    # the ellipsoid's footprint on the canvas: it spans at least a tenth of the view's height
+    # (at the default zoom a 0.1 m ellipsoid, 2.6 m away, spans about a twentieth)
+    ys, xs = np.nonzero(np.abs(shown - hidden).max(axis=2) > 30)
+    assert ys.size, "the ellipsoid is not drawn"
+    extent_px = max(np.ptp(ys), np.ptp(xs))
+    assert extent_px >= 0.1 * shown.shape[0], f"spans {extent_px} px of {shown.shape[0]}"

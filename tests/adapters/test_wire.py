@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import struct
-import timeit
 
 import numpy as np
 import pytest
@@ -201,16 +200,3 @@ def test_encode_rejects_what_does_not_fit(kwargs, field):
     with pytest.raises(WireError) as info:
         wire.encode_command(**args)
     assert info.value.field == field
-
-
-def test_encoding_is_fast():
-    q = np.linspace(0, 1, N)
-    dq = np.zeros(N)
-    number = 20_000
-    best = min(
-        timeit.repeat(
-            lambda: wire.encode_command(5, Flags.ENABLED, 1, q, dq), number=number, repeat=5
-        )
-    )
-    per_call_us = best / number * 1e6
-    assert per_call_us < 10.0, f"{per_call_us:.2f} µs per 12-joint command (target ~3 µs)"

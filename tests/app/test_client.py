@@ -14,16 +14,20 @@ import numpy as np
 import pytest
 
 from cram_teleop.client import (
+    Activity,
     AuthError,
     Client,
     ConnectionFailed,
     LeaseConflict,
+    Mode,
     NotEnabled,
+    StatusCode,
+    StatusView,
     StreamError,
     ValidationFailed,
 )
 from cram_teleop.errors import CramError
-from cram_teleop.testing import free_port
+from cram_teleop.testing import CramServer, free_port
 
 pytestmark = pytest.mark.slow
 
@@ -40,12 +44,63 @@ def test_fixture_gives_a_running_server_with_url_token_and_client(cram_server):
     assert health["controller"] is True and health["drive_connected"] is True
 
 
+def test_a_test_server_writes_nothing_into_the_working_directory(tmp_path, monkeypatch):
+    """The fixture's server (`CramServer` with the fixture's default options) does not record,
+    whatever the environment says; asked to, it records where it is told.
+
+    Run from an empty working directory, with CRAM_RECORD=true in the environment: after a
+    move and a stop the directory is still empty (no ./data). Catches the helper leaving the
+    decision to `serve`'s default (record into ./data), as it did when it dropped every CRAM_*
+    variable, CRAM_RECORD=false included.
+    """
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("CRAM_RECORD", "true")
+    with CramServer() as server:
+        assert server.data_dir is None
+        server.client.move_to(server.home, timeout=10)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+    recordings = tmp_path / "elsewhere"
+    with CramServer(record=True, data_dir=recordings) as server:
+        assert server.data_dir == recordings
+        server.client.move_to(server.home, timeout=10)
+    assert [p.suffix for p in recordings.iterdir()] == [".mcap"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["elsewhere"]
+
+
 def test_state_reports_joints_pose_and_measures(cram_client):
     s = cram_client.state()
     assert len(s["q_command"]) == 12 and s["enabled"] is True
     assert set(s["ee"]) == {"position", "wxyz"}
     assert 0.0 < s["measures"]["whim"] <= 1.0
     assert s["loop"]["rate_hz"] > 100
+
+
+def test_status_is_the_state_typed_by_the_status_type(cram_client):
+    """`status()` is the state as a `StatusView`: the code a `StatusCode` member, nested
+    objects as views, the same values as the dict. The two reads are compared when they are
+    of the same controller tick: the code can change between two reads (a clean-clone run
+    read CONVERGED, then TRACKING), so reads of different ticks prove nothing."""
+    for _ in range(100):  # statuses come at 100 Hz: two reads a few ms apart often share one
+        state = cram_client.state()
+        view = cram_client.status()
+        if view.tick == state["tick"]:
+            break
+    else:
+        raise AssertionError("no two reads of the same tick in 100 tries")
+    assert isinstance(view, StatusView)
+    assert isinstance(view.code, StatusCode) and isinstance(view.mode, Mode)
+    assert view.code == state["code"] and view.enabled is state["enabled"]
+    assert len(view.ee.position) == 3 and view.loop.rate_hz > 100
+    with cram_client.open_stream(rate=50) as stream:
+        assert isinstance(stream.next_status().activity, Activity)
+        assert isinstance(stream.latest_status().code, StatusCode)
+
+
+def test_the_client_s_status_types_are_the_controller_s():
+    from cram_teleop.control import status, status_view
+
+    assert StatusCode is status.StatusCode and Activity is status.Activity
+    assert Mode is status.Mode and StatusView is status_view.StatusView
 
 
 def test_move_to_waits_until_reached(cram_client, cram_server):
@@ -99,6 +154,30 @@ def test_configure_returns_the_new_config_and_refuses_invalid_values(cram_client
         cram_client.configure(threshold=old)
 
 
+def test_config_view_is_the_config_typed_by_the_table_of_tunables(cram_client):
+    """Every row of the table is a field, with the flat config's value, in the row's type."""
+    from dataclasses import fields
+
+    from cram_teleop.control.tunables import tunables
+
+    flat = cram_client.config()
+    view = cram_client.config_view()
+    rows = {t.name: t for t in tunables()}
+    assert [f.name for f in fields(view) if f.name != "extra"] == list(rows)
+    for name, t in rows.items():
+        got, want = getattr(view, name), flat.get(name)
+        if t.kind == "choice":
+            assert isinstance(got, t.choices) and got.value == want, name
+        elif t.kind in ("weights", "per_joint"):
+            assert np.array_equal(np.array(got, dtype=float), np.array(want, dtype=float)), name
+        else:
+            assert isinstance(got, float) and got == want, name
+    assert dict(view.extra) == {k: v for k, v in flat.items() if k not in rows}
+    assert {f.name: f.metadata["unit"] for f in fields(view) if f.name in rows} == {
+        name: t.unit for name, t in rows.items()
+    }
+
+
 def test_lease_conflict_names_the_holder(cram_client, cram_server):
     other = Client(cram_server.url, cram_server.token, client_id="other-user")
     try:
@@ -121,15 +200,25 @@ def test_wrong_token_raises_auth_error(cram_server):
 
 
 def test_stream_yields_states_at_the_requested_rate(cram_client):
-    ticks = []
-    t0 = None
-    for state in cram_client.stream(rate=20):
-        t0 = t0 or time.monotonic()
-        ticks.append(state["tick"])
-        if time.monotonic() - t0 >= 1.0:
-            break
-    assert 12 <= len(ticks) <= 23  # 20 Hz over one second (a loaded machine lags)
-    assert ticks == sorted(ticks)
+    """States in order, one per 50 ms at 20 Hz, the period read from the controller's clock.
+
+    Each pushed state carries the newest status, and the controller publishes one every
+    1 / status_rate_hz (10 ms) of its own clock (`time`): two states pushed 50 ms apart are
+    4, 5 or 6 status periods apart (quantisation, plus the bus's jitter). A late push moves
+    only its own two intervals, so the median interval is 50 ms within one status period;
+    a stream at another rate moves it by 10 ms or more. Catches states out of order and a
+    stream that ignores `rate`. How steadily it keeps 20 Hz is a speed: `bench/bench_rates.py`.
+    """
+    rate_hz = 20.0
+    status_period = 0.01  # the fixture's server publishes statuses at serve's default 100 Hz
+    with cram_client.open_stream(rate=rate_hz) as stream:
+        assert stream.hello["rate_hz"] == rate_hz
+        states = [stream.next_state() for _ in range(21)]
+    ticks = [s["tick"] for s in states]
+    times = np.array([s["time"] for s in states])
+    assert ticks == sorted(ticks) and np.all(np.diff(times) >= 0)
+    median = float(np.median(np.diff(times)))
+    assert abs(median - 1.0 / rate_hz) <= status_period + 1e-6, f"median {median * 1e3:.1f} ms"
 
 
 def test_stream_twist_moves_and_stops_when_released(cram_client):
@@ -176,7 +265,7 @@ def _example(name: str):
 
 def test_inspection_sweep_example_reaches_every_point(cram_client, cram_server, capsys):
     sweep = _example("inspection_sweep")
-    args = ["--url", cram_server.url, "--token", cram_server.token, "--rows", "2", "--cols", "1"]
+    args = ["--url", cram_server.url, f"--token={cram_server.token}", "--rows", "2", "--cols", "1"]
     assert sweep.main([*args, "--step", "0.01", "--timeout", "4"]) == 0
     out = capsys.readouterr().out
     assert out.count("True") == 2
@@ -185,7 +274,7 @@ def test_inspection_sweep_example_reaches_every_point(cram_client, cram_server, 
 def test_log_measures_example_writes_a_csv_row_per_state(cram_client, cram_server, tmp_path):
     log = _example("log_measures")
     out = tmp_path / "m.csv"
-    args = ["--url", cram_server.url, "--token", cram_server.token, "--out", str(out)]
+    args = ["--url", cram_server.url, f"--token={cram_server.token}", "--out", str(out)]
     assert log.main([*args, "--rate", "50", "--seconds", "0.5"]) == 0
     with out.open() as f:
         rows = list(csv.DictReader(f))

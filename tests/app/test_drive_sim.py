@@ -22,9 +22,10 @@ import pytest
 
 from cram_teleop.adapters.bus import JointBus, open_session
 from cram_teleop.adapters.wire import Flags, JointState
+from cram_teleop.core.configurations import cram_configurations
 
 N = 12
-Q0 = np.array([0.65] + [0.0] * (N - 1))
+Q0 = np.array(cram_configurations().q("straight"))
 ZERO = np.zeros(N)
 ROOT = Path(__file__).resolve().parents[2]
 ROBOT = "simtest"
@@ -66,6 +67,8 @@ class Drive:
                 robot_id,
                 "--zenoh-connect",
                 endpoint,
+                "--initial-q",
+                "straight",  # the paper's start (the default is the bent home pose)
                 *extra,
             ],
             stdout=self.log_file,
@@ -165,15 +168,34 @@ def rig(server):
 # --- behaviour -------------------------------------------------------------------------------
 
 
-def test_starts_at_the_straight_pose_and_publishes_at_500_hz(rig):
-    time.sleep(0.5)
+def test_starts_at_the_named_straight_pose_and_publishes_at_500_hz(rig):
+    """One state per 2 ms tick, in order, a loss only a rare event; the period from the stamps.
+
+    The drive numbers each state (seq +1 per tick) and stamps it when it publishes it, on
+    absolute 2 ms deadlines. States go with CongestionControl.DROP (the newest wins): under a
+    loaded CI machine a stalled hop may drop one (two were lost in a clean-clone run), which
+    is the policy, not the drive's fault; `tests/adapters/test_bus.py` checks that none is lost
+    when none need be. So: the seqs received only go up (no reorder, no duplicate); at most
+    a tenth of them is missing (a loss is a rare event under load, two in about 200 in that
+    run; a tenth missing is a broken stream, and a quarter does not pass); and the median
+    interval between received states is the period: an on-time tick lies within its wake-up
+    jitter (well under 0.1 ms) of the grid, a late or lost one moves only its own intervals,
+    so the median stays the period unless most are late, and a drive on another rate (or
+    publishing twice per tick) moves it by 20 % or more. How steadily it keeps 500 Hz under
+    load is a speed: `bench/bench_rates.py` measures it.
+    """
+    assert wait_until(lambda: len(rig.since(time.time_ns() - 400 * MS)) >= 150, timeout=10)
     state = rig.latest()
     np.testing.assert_allclose(state.position, Q0, atol=1e-4)
     window = rig.since(time.time_ns() - 400 * MS)
-    seqs = [s.seq for s in window]
-    assert seqs == sorted(seqs)
-    rate = (len(window) - 1) / ((window[-1].stamp_ns - window[0].stamp_ns) * 1e-9)
-    assert 300 < rate < 550, f"{rate:.0f} Hz"  # 500 Hz; a busy shared machine may skip ticks
+    seqs = np.array([s.seq for s in window])
+    assert np.all(np.diff(seqs) > 0), "states reordered or repeated"
+    span = int(seqs[-1] - seqs[0])
+    assert len(seqs) - 1 >= 0.9 * span, f"{span + 1 - len(seqs)} of {span + 1} states missing"
+    stamps_s = np.array([s.stamp_ns for s in window]) * 1e-9
+    period = 1.0 / 500.0
+    median = float(np.median(np.diff(stamps_s)))
+    assert abs(median - period) < 0.1 * period, f"median interval {median * 1e3:.3f} ms"
     assert rig.alive and rig.alive[-1] is True
 
 

@@ -149,13 +149,17 @@ def test_drive_back_needs_re_enable_and_does_not_jump(rig):
     obs, procs = rig
     move_somewhere(obs)
     time.sleep(0.3)
+    t_kill = time.monotonic()
     procs["drive"].kill()
     procs["drive"].wait(5)
-    assert obs.first_status_after(time.monotonic() - 1, lambda s: s["code"] == "DRIVE_LOST")
-    # a new drive starts at a different pose (its default straight pose)
+    # the loss of *this* drive: a status after the kill (the start-up's DRIVE_LOST, before the
+    # first connection, can lie within a second before it and once made this test look for
+    # the drive's return before its loss had been noticed)
+    lost = obs.first_status_after(t_kill, lambda s: s["code"] == "DRIVE_LOST")
+    assert lost is not None, "the killed drive was not noticed"
+    # a new drive starts at a different pose (its default pose, not where the arm went)
     procs["drive"] = spawn("drive-sim", "--zenoh-connect", procs["endpoint"])  # controller only
-    t_back = time.monotonic()
-    back = obs.first_status_after(t_back, lambda s: s["drive_connected"], timeout=15)
+    back = obs.first_status_after(lost[0], lambda s: s["drive_connected"], timeout=15)
     assert back is not None
     time.sleep(0.5)
     st = obs.client.status
@@ -202,6 +206,12 @@ def test_controller_killed_drive_stops_within_200ms(rig):
 
 
 def test_stop_latches_through_the_bus_and_enable_starts_no_motion(rig):
+    """After a stop, enabling again commands the drive to hold still, not to resume.
+
+    Checked on the commands themselves: they must keep arriving, enabled, with zero velocity
+    and one position. Catches an enable that resumes the target from before the stop, and,
+    because the commands must arrive, a test passing only because none were seen.
+    """
     obs, _ = rig
     move_somewhere(obs)
     obs.client.stop("test")
@@ -212,8 +222,13 @@ def test_stop_latches_through_the_bus_and_enable_starts_no_motion(rig):
     assert st is not None and st["target"] is None
     t0 = time.monotonic()
     time.sleep(0.3)
-    moving = [c for c in obs.commands_after(t0) if np.any(c.velocity != 0)]
+    after = obs.commands_after(t0)
+    assert len(after) >= 2, f"{len(after)} commands arrived after the enable (two to compare)"
+    assert all(c.flags & wire.Flags.ENABLED for c in after)
+    moving = [c for c in after if np.any(c.velocity != 0)]
     assert not moving
+    positions = np.array([c.position for c in after])
+    assert np.ptp(positions, axis=0).max() == 0.0, "the held position must not change"
 
 
 HUNG_SUBSCRIBER = """

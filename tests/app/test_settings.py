@@ -4,18 +4,21 @@ from __future__ import annotations
 
 import argparse
 
+import numpy as np
 import pytest
 
 from cram_teleop.app.settings import (
-    CRAM_STRAIGHT_Q,
+    CRAM_HOME_Q,
     DEFAULT_ENDPOINT,
     DriveSimSettings,
+    ServeSettings,
     ZenohSettings,
     add_zenoh_arguments,
     default_endpoints,
     load_settings,
     settings_from_args,
 )
+from cram_teleop.core.ik import IKParams
 from cram_teleop.errors import InvalidInput
 
 
@@ -41,9 +44,41 @@ def test_defaults():
     assert drive.zenoh_listen == [] and drive.zenoh_connect == [DEFAULT_ENDPOINT]
     assert drive.rate_hz == 500 and drive.time_constant_s == 0.02
     assert drive.watchdog_s == 0.1 and drive.lease_ms == 500
-    assert drive.initial_q == list(CRAM_STRAIGHT_Q) and len(drive.initial_q) == 12
+    assert len(drive.initial_q) == 12
     server = load_settings(ZenohSettings)
     assert server.zenoh_listen == [DEFAULT_ENDPOINT] and server.zenoh_connect == []
+
+
+def harmonic_isotropy_at(q) -> float:
+    from cram_teleop.core import measures
+    from cram_teleop.core.robot import load_robot
+
+    robot = load_robot()
+    _, J = robot.kinematics(np.asarray(q, dtype=float))
+    return float(measures.harmonic_isotropy(measures.jacobian_block(J, robot.is_revolute)))
+
+
+def test_the_default_start_pose_is_well_conditioned_and_the_same_for_server_and_drive():
+    drive = load_settings(DriveSimSettings)
+    server = load_settings(ServeSettings)
+    assert drive.initial_q == server.initial_q
+    # away from the singular straight pose: above the damping threshold H_0 (0.1 by default)
+    assert harmonic_isotropy_at(drive.initial_q) > IKParams().threshold
+
+
+@pytest.mark.parametrize("cls", [DriveSimSettings, ServeSettings])
+def test_the_papers_straight_start_is_a_named_pose(cls):
+    s = load_settings(cls, {"initial_q": "straight"})
+    assert s.initial_q == [0.65] + [0.0] * 11  # the paper's start: q1 = 0.65 m, angles 0
+    # singular: the smallest singular value of the block is rounding, so Δ_H is ~0
+    assert harmonic_isotropy_at(s.initial_q) < 1e-12
+    assert load_settings(cls, {"initial_q": "home"}).initial_q == list(CRAM_HOME_Q)
+
+
+def test_the_default_start_is_the_scenes_home_preset():
+    from cram_teleop.adapters.scene.server import HOME_Q
+
+    assert tuple(CRAM_HOME_Q) == tuple(HOME_Q)
 
 
 @pytest.mark.parametrize(
@@ -176,3 +211,20 @@ def test_zenoh_config_file_leaves_unset_endpoints_to_the_file(tmp_path):
 def test_non_field_attributes_are_ignored():
     args = argparse.Namespace(func=print, command="drive-sim", robot_id="abc")
     assert settings_from_args(ZenohSettings, args).robot_id == "abc"
+
+
+def test_recording_caps_have_flags_defaults_and_must_be_consistent():
+    from cram_teleop.app.settings import ControllerSettings, add_controller_arguments
+
+    defaults = load_settings(ControllerSettings)
+    assert defaults.record and defaults.record_max_total_mib == 1024
+    assert defaults.record_max_file_mib == 100
+    p = argparse.ArgumentParser()
+    add_controller_arguments(p)
+    args = p.parse_args(["--record-max-file-mib", "10", "--record-max-total-mib", "50"])
+    s = settings_from_args(ControllerSettings, args)
+    assert (s.record_max_file_mib, s.record_max_total_mib) == (10, 50)
+    with pytest.raises(InvalidInput, match="record_max_file_mib"):
+        load_settings(ControllerSettings, {"record_max_file_mib": 200, "record_max_total_mib": 100})
+    with pytest.raises(InvalidInput, match="record_max_total_mib"):
+        load_settings(ControllerSettings, {"record_max_total_mib": 0})

@@ -12,7 +12,10 @@ from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, 
 
 from cram_teleop.control.config import ControllerConfig
 from cram_teleop.control.controller import (
+    DRIVE_DELETE_GRACE_S,
     DRIVE_SETTLE_S,
+    Activity,
+    Condition,
     Controller,
     Event,
     EventKind,
@@ -21,6 +24,8 @@ from cram_teleop.control.controller import (
     StatusCode,
     TickInputs,
 )
+from cram_teleop.core import measures as core_measures
+from cram_teleop.core.configurations import cram_configurations
 from cram_teleop.core.inputs import parse_joint_jog, parse_pose, parse_twist
 from cram_teleop.core.robot import load_robot
 from cram_teleop.core.transforms import matrix_to_wxyz
@@ -28,7 +33,7 @@ from cram_teleop.errors import InvalidInput
 
 ROBOT = load_robot()
 # A well-conditioned pose (Delta_H ~ 0.65), inside the +-45 deg dead zone except joint 6.
-HOME = np.array([0.65, 0.51, -0.54, -0.3, 0.67, -0.84, 0.74, -0.89, 0.01, -0.54, -0.3, 0.34])
+HOME = np.array(cram_configurations().q("research_home"))
 DT = 0.002
 
 
@@ -158,11 +163,64 @@ def test_drive_loss_is_detected_and_needs_a_re_enable_without_jump():
     assert status.target is None
 
 
-def test_drive_liveliness_loss_is_immediate():
+def test_a_liveliness_delete_followed_by_states_is_no_drive_loss():
+    """Zenoh sends a DELETE of the drive's key when a twin declaration of it goes (a route
+    through a relaying peer, a restarted drive's old token) although the drive lives on
+    (tests/adapters/test_bus.py shows it on real sessions): its states keep coming, so the
+    arm stays enabled."""
     rig = Rig()
     rig.tick()
-    _, status = rig.tick(drive_alive=False)
-    assert status.code is StatusCode.DRIVE_LOST
+    rig.tick(target=(pose_of(HOME + 0.05), rig.t, "test"))
+    _, status = rig.tick(drive_alive=False)  # the DELETE; this tick's state predates it
+    for _ in range(round(2 * DRIVE_DELETE_GRACE_S / DT)):
+        _, status = rig.tick()
+        assert status.enabled and status.drive_connected, status.code
+    assert status.code in (StatusCode.TRACKING, StatusCode.NEAR_SINGULAR, StatusCode.CONVERGED)
+
+
+def test_a_liveliness_delete_without_states_is_a_loss_before_the_timeout():
+    rig = Rig()
+    rig.tick()
+    rig.tick(drive_alive=False)
+    deleted_at = rig.t
+    rig.drive_on = False  # the drive was killed: no state follows its token's removal
+    lost_at = None
+    while lost_at is None and rig.t - deleted_at < 1.0:
+        cmd, status = rig.tick()
+        if status.code is StatusCode.DRIVE_LOST:
+            lost_at = rig.t
+            assert not cmd.enabled
+    assert lost_at is not None
+    # lost once the grace has passed (one tick of quantisation), well before the timeout
+    assert DRIVE_DELETE_GRACE_S < lost_at - deleted_at <= DRIVE_DELETE_GRACE_S + DT + 1e-9
+    assert lost_at - deleted_at < rig.config.drive_timeout_s
+
+
+def test_a_restarted_controller_starts_stopped_and_needs_an_explicit_enable():
+    config = ControllerConfig.from_robot(ROBOT)
+    ctrl = Controller(ROBOT, config, HOME, enable_on_connect=True, stopped=True)
+    jog = parse_joint_jog({"0": 0.05}, ROBOT.n, duration=0.5)
+    t, seq = 0.0, 0
+    for _ in range(round(3 * DRIVE_SETTLE_S / DT)):  # the drive connects and stays steady
+        t, seq = t + DT, seq + 1
+        cmd, st = ctrl.tick(
+            t,
+            TickInputs(measured=MeasuredState(HOME, seq, t), joint_jog=(jog, t, "ws")),
+        )
+        assert st.code is StatusCode.ESTOP and st.stop_latched and not st.enabled
+        assert not cmd.enabled
+        np.testing.assert_array_equal(cmd.position, HOME)
+        np.testing.assert_array_equal(cmd.velocity, 0.0)
+    t, seq = t + DT, seq + 1
+    cmd, st = ctrl.tick(
+        t, TickInputs(measured=MeasuredState(HOME, seq, t), events=[Event(EventKind.ENABLE)])
+    )
+    assert st.enabled and not st.stop_latched
+    # the jogs sent while it was stopped were dropped: nothing moves after the enable
+    for _ in range(50):
+        t, seq = t + DT, seq + 1
+        cmd, st = ctrl.tick(t, TickInputs(measured=MeasuredState(HOME, seq, t)))
+        np.testing.assert_allclose(cmd.position, HOME, atol=1e-12)
 
 
 def test_twist_jog_is_hold_to_run():
@@ -223,7 +281,7 @@ def test_config_rejects_unknown_fields_and_limits_above_the_drive():
 
 
 def test_status_reports_near_singular_at_the_straight_pose():
-    straight = np.array([0.65] + [0.0] * 11)
+    straight = np.array(cram_configurations().q("straight"))
     rig = Rig(q0=straight)
     rig.tick()
     rig.tick(
@@ -257,7 +315,9 @@ class ControllerMachine(RuleBasedStateMachine):
 
     @rule()
     def near_singular_target(self):
-        self._ticks(target=(pose_of(np.array([0.65] + [0.0] * 11)), self.rig.t, "hyp"))
+        self._ticks(
+            target=(pose_of(np.array(cram_configurations().q("straight"))), self.rig.t, "hyp")
+        )
 
     @rule(bad=st.sampled_from([[math.nan, 0, 0], [math.inf, 0, 0], [1e400, 0, 0]]))
     def invalid_target(self, bad):
@@ -333,3 +393,186 @@ class ControllerMachine(RuleBasedStateMachine):
 
 TestControllerMachine = ControllerMachine.TestCase
 TestControllerMachine.settings = settings(max_examples=25, stateful_step_count=15, deadline=None)
+
+
+# --- activity, conditions, settled convergence, stall --------------------------------------
+
+
+def independent_errors(q, target) -> tuple[float, float]:
+    """Position [m] and rotation [rad] errors of FK(q) to `target`, without the controller."""
+    T = ROBOT.fk(q)
+    Td = target.T_base_target
+    cos = (np.trace(Td[:3, :3] @ T[:3, :3].T) - 1.0) / 2.0
+    return float(np.linalg.norm(Td[:3, 3] - T[:3, 3])), math.acos(min(1.0, max(-1.0, cos)))
+
+
+@pytest.mark.parametrize("distance_m", [0.03, 0.05])
+def test_step_response_settles_without_leaving_the_tolerance(distance_m):
+    """Once the command is within the configured tolerance it never leaves it (no overshoot
+    under the acceleration limits), and CONVERGED means in tolerance and at rest for
+    settle_time_s."""
+    rig = Rig()
+    cfg = rig.config
+    tol_p, tol_r = cfg.converged_position_m, cfg.converged_rotation_rad
+    T0 = ROBOT.fk(rig.drive_q)
+    target = parse_pose(T0[:3, 3] + [distance_m, 0.0, 0.0], matrix_to_wxyz(T0[:3, :3]))
+    rig.tick(target=(target, rig.t, "test"))
+    start = len(rig.statuses)
+    rig.run(round(2.0 / DT))
+    cmds, statuses = rig.commands[start:], rig.statuses[start:]
+    errs = np.array([independent_errors(c.position, target) for c in cmds])
+    inside = (errs[:, 0] <= tol_p) & (errs[:, 1] <= tol_r)
+    first_in = int(np.argmax(inside))
+    assert inside[first_in], "never within the tolerance"
+    assert inside[first_in:].all(), (
+        f"left the tolerance after reaching it: {errs[first_in:, 0].max() * 1e3:.3f} mm"
+    )
+    codes = [s.code for s in statuses]
+    first_conv = codes.index(StatusCode.CONVERGED)
+    assert statuses[first_conv].activity is Activity.CONVERGED
+    settle = round(cfg.settle_time_s / DT)
+    # the status of tick k reports the pose before its command: commands k-settle .. k
+    window = cmds[first_conv - settle : first_conv + 1]
+    speeds = np.array([np.abs(c.velocity).max() for c in window])
+    assert speeds.max() <= cfg.rest_velocity, "CONVERGED before the command was at rest"
+    assert inside[first_conv - settle - 1 : first_conv].all()
+    assert all(c is StatusCode.CONVERGED for c in codes[first_conv:])  # and it stays
+    assert all(s.activity is Activity.TRACKING for s in statuses[:first_conv])
+
+
+def test_converged_is_not_hidden_by_near_singular():
+    """At the straight (singular) start pose a target on the spot converges: the code says
+    CONVERGED and NEAR_SINGULAR is still listed among the conditions."""
+    q_straight = np.array(cram_configurations().q("straight"))
+    rig = Rig(q0=q_straight)
+    rig.tick(target=(pose_of(q_straight), rig.t, "test"))
+    rig.run(round(3 * rig.config.settle_time_s / DT))
+    status = rig.statuses[-1]
+    assert status.activity is Activity.CONVERGED
+    assert Condition.NEAR_SINGULAR in status.conditions
+    assert status.code is StatusCode.CONVERGED
+    d = status.to_json()
+    assert d["code"] == "CONVERGED" and d["activity"] == "CONVERGED"
+    assert "NEAR_SINGULAR" in d["conditions"]
+
+
+def test_a_jog_that_expires_normally_ends_holding_not_halted():
+    rig = Rig()
+    jog = parse_twist([0.05, 0, 0], [0, 0, 0], "base", 0.1)
+    for _ in range(40):
+        rig.tick(twist=(jog, rig.t, "test"))
+    assert rig.statuses[-1].activity is Activity.JOGGING
+    start = len(rig.statuses)
+    rig.run(round(1.0 / DT))  # released: no refresh
+    statuses, cmds = rig.statuses[start:], rig.commands[start:]
+    braking = [i for i, s in enumerate(statuses) if Condition.INPUT_STALE in s.conditions]
+    assert braking, "the expiry is reported while the arm brakes"
+    at_rest = next(i for i, c in enumerate(cmds) if not c.velocity.any())
+    assert max(braking) <= at_rest  # ... and only until it is at rest
+    for s in statuses[at_rest + 1 :]:
+        assert s.activity is Activity.HOLDING and s.code is StatusCode.IDLE
+        assert Condition.INPUT_STALE not in s.conditions
+        assert s.code is not StatusCode.HALTED_STALE_INPUT
+
+
+def test_unreachable_target_is_given_up_after_the_stall_and_the_command_rests():
+    rig = Rig()
+    T0 = ROBOT.fk(rig.drive_q)
+    target = parse_pose(T0[:3, 3] + [5.0, 0.0, 0.0], matrix_to_wxyz(T0[:3, :3]))
+    rig.tick(target=(target, rig.t, "test"))
+    start = len(rig.statuses)
+    rig.run(round(8.0 / DT))
+    statuses, cmds = rig.statuses[start:], rig.commands[start:]
+    activities = [s.activity for s in statuses]
+    assert Activity.UNREACHABLE in activities, "never given up"
+    k = activities.index(Activity.UNREACHABLE)
+    assert statuses[k].code is StatusCode.UNREACHABLE
+    assert all(a is Activity.UNREACHABLE for a in activities[k:])
+    # the stall: from when on the error never again shrinks by 1 mm (FK of the commands)
+    errs = np.array([independent_errors(c.position, target)[0] for c in cmds])
+    later_min = np.minimum.accumulate(errs[::-1])[::-1]
+    stall = int(np.argmax(later_min >= errs - 1e-3))
+    assert (k - stall) * DT <= 2.0, f"given up {(k - stall) * DT:.2f} s after the stall"
+    after = np.array([c.position for c in cmds[k:]])
+    assert np.ptp(after, axis=0).max() <= 1e-5
+    assert errs[k] > 1.0 and math.isclose(statuses[k].error_position, errs[k], rel_tol=1e-9)
+
+
+def test_a_change_of_code_carries_its_measures_even_on_a_tick_without_detail():
+    """The loop publishes every change of code, also on ticks it asked without detail (to
+    save the eigen-decomposition): such a status must still carry its measures, since
+    readers (GET /state) take the newest status whole. Measures checked against the block's
+    own `all_measures`."""
+    rig = Rig()
+    ctrl, t = rig.ctrl, rig.t
+    target = pose_of(HOME + 0.05)
+    codes, seen = [], 0
+    q_before = rig.drive_q.copy()  # the measures are those of the tick's start configuration
+    for i in range(1500):
+        t += DT
+        inputs = TickInputs(measured=MeasuredState(rig.drive_q.copy(), 10_000 + i, t))
+        if i == 0:
+            inputs.target = (target, t, "test")
+        cmd, st = ctrl.tick(t, inputs, detail=False)
+        rig.drive_q = cmd.position.copy()
+        q_start, q_before = q_before, cmd.position.copy()
+        if codes and st.code is not codes[-1]:
+            seen += 1
+            assert st.measures is not None, f"{codes[-1].value} -> {st.code.value} without measures"
+            _, J = ROBOT.kinematics(q_start)
+            block = J[:3][:, ROBOT.is_revolute]
+            want = core_measures.all_measures(block, ctrl.config.ik.W)
+            np.testing.assert_allclose(tuple(st.measures), tuple(want), rtol=1e-12, atol=1e-15)
+        elif codes:
+            assert st.measures is None  # no detail asked, nothing changed: not computed
+        codes.append(st.code)
+    assert seen >= 1, f"the target never changed the code: {sorted({c.value for c in codes})}"
+
+
+def test_the_controllers_own_stall_is_not_the_drives_silence():
+    """The controller is not scheduled for 120 ms (both processes starved on a busy machine,
+    as in the load bench); the drive's states of that time are still in flight at the first
+    tick after it: no DRIVE_LOST, and the arm stays enabled."""
+    rig = Rig()
+    rig.tick()
+    stall = 0.12  # over drive_timeout_s, under the restart silence of the seq check
+    assert rig.config.drive_timeout_s < stall < 2 * rig.config.drive_timeout_s
+    rig.t += stall  # no tick and no state delivered meanwhile
+    rig.drive_on = False  # this tick sees no new state yet (they arrive a moment later)
+    _, status = rig.tick()
+    assert status.drive_connected and status.enabled, status.code
+    rig.drive_on = True
+    _, status = rig.tick()
+    assert status.drive_connected and status.enabled, status.code
+
+
+def lost_after(rig: Rig) -> float:
+    """Tick on time with no drive state until the drive is lost; the time that took [s]."""
+    rig.drive_on = False
+    start = rig.t
+    while rig.t - start < 1.0:
+        cmd, status = rig.tick()
+        if not status.drive_connected:
+            assert not cmd.enabled
+            return rig.t - start
+    raise AssertionError("the silent drive was never lost")
+
+
+def test_a_drive_silent_while_the_controller_runs_on_time_is_lost_at_the_timeout():
+    """Forgiving the controller's own stalls does not delay detection while it runs on
+    time: lost after drive_timeout_s (to one tick) of silence."""
+    rig = Rig()
+    timeout = rig.config.drive_timeout_s
+    assert timeout < lost_after(rig) <= timeout + DT + 1e-9
+
+
+def test_a_drive_silent_after_an_own_stall_is_lost_a_timeout_later():
+    """A stall with no state in it, then silence on time: the stall is forgiven (beyond
+    its first two periods), the silence after it is not."""
+    rig = Rig()
+    rig.tick()
+    rig.drive_on = False
+    rig.t += 0.12
+    rig.tick()  # the first tick after the stall: no state yet, not lost
+    timeout = rig.config.drive_timeout_s
+    assert timeout - 2 * DT - 1e-9 < lost_after(rig) <= timeout + DT + 1e-9

@@ -164,6 +164,28 @@ def test_watchdog_trips_after_watchdog_s_exactly(cram_limits):
     assert 0.1 <= ticks * DT + 1e-12 <= 0.1 + 2 * DT
 
 
+def test_the_watchdog_counts_watchdog_dt_not_the_physics_dt(cram_limits):
+    """A step of 150 ms of wall time (the drive itself was not scheduled) with the watchdog
+    counting 2 periods does not trip a 100 ms watchdog, while the physics integrates the
+    150 ms; by default the watchdog counts the whole dt and trips."""
+    forgiving = DriveModel(cram_limits, straight(), time_constant_s=TAU, watchdog_s=0.1)
+    strict = DriveModel(cram_limits, straight(), time_constant_s=TAU, watchdog_s=0.1)
+    target = straight()
+    target[1] = 0.5
+    for model in (forgiving, strict):
+        model.step(DT, target)
+    forgiving.step(0.15, watchdog_dt=2 * DT)
+    strict.step(0.15)
+    assert not forgiving.watchdog_stop and forgiving.following
+    assert strict.watchdog_stop
+    # the physics saw the whole step: the same position as a model that steps 0.15 s with
+    # a watchdog that cannot trip
+    reference = DriveModel(cram_limits, straight(), time_constant_s=TAU, watchdog_s=10.0)
+    reference.step(DT, target)
+    reference.step(0.15)
+    np.testing.assert_array_equal(forgiving.position, reference.position)
+
+
 def test_stop_latches_until_enabled_without_stop(cram_limits):
     model, target = moving_model(cram_limits)
     samples = run(model, 0.3, target, enabled=True, stop=True)

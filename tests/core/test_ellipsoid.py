@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from cram_teleop.core import measures
+from cram_teleop.core.configurations import cram_configurations
 from cram_teleop.core.ellipsoid import task_ellipsoid, velocity_ellipsoid
 from cram_teleop.core.robot import load_robot
 
@@ -63,15 +64,47 @@ def test_random_J_with_a_rotation_matches_svd_and_eigh(seed):
 
 def test_singular_block_has_a_zero_radius_along_the_lost_direction():
     robot = load_robot()
-    q = np.array([0.65] + [0.0] * 11)  # the paper's straight start: singular
+    q = np.array(cram_configurations().q("straight"))  # the paper's straight start: singular
     _, J = robot.kinematics(q)
     block = measures.jacobian_block(J, robot.is_revolute)
     e = velocity_ellipsoid(block)
-    assert e.radii[0] == pytest.approx(0.0, abs=1e-9)
+    # The block is exactly rank 2 but its entries carry FK rounding of ~eps |J| each; by Weyl's
+    # bound the computed σ_min is at most |E|_F <= sqrt(3 n) eps max|J| + the SVD's own
+    # ~eps |J|_2, about 1e-14 here. 1e-12 is that with a margin of 100, and 1e4 below the
+    # sqrt(eps) |J| = 1.5e-8 that a square root of a rounded zero eigenvalue of J Jᵀ gives.
+    assert e.radii[0] <= 1e-12
     assert e.radii[1] > 0.5
     # straight up the z axis: no translational velocity along z from the revolute joints
     assert_same_axis(e.short_axis, np.array([0.0, 0.0, 1.0]))
-    assert np.linalg.norm(block.T @ e.short_axis) < 1e-9
+    # |Jᵀ u_min| = σ_min, the same bound
+    assert np.linalg.norm(block.T @ e.short_axis) <= 1e-12
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_a_rotated_rank_2_block_has_a_lost_radius_at_rounding_level_not_sqrt_eps(seed):
+    # J = R diag(0, s1, s2) Vᵀ in general position: J Jᵀ's zero eigenvalue comes out as
+    # ±eps |J|² from eigh, whose square root would be ~1e-8. The SVD of J is accurate to
+    # |E|_2 <= (rounding of J's product, ~3 n eps |J|) + the SVD's ~eps |J|_2: < 1e-14 for
+    # |J| <= 2 and n = 7; the bound 1e-12 leaves a margin of 100.
+    rng = np.random.default_rng(seed)
+    R = random_rotation(rng)
+    V = np.linalg.qr(rng.normal(size=(7, 7)))[0][:, :3]
+    J = R @ np.diag([0.0, *np.sort(rng.uniform(0.5, 2.0, 2))]) @ V.T
+    e = velocity_ellipsoid(J)
+    assert e.radii[0] <= 1e-12
+    assert_same_axis(e.short_axis, R[:, 0])
+    np.testing.assert_allclose(e.radii[1:], np.linalg.svd(J, compute_uv=False)[1::-1], rtol=1e-12)
+
+
+def test_a_rank_deficient_task_weight_has_an_exactly_zero_radius():
+    # W = R diag(0, 1, 10) Rᵀ: eigh's zero eigenvalue is ±(a few eps) |W|; eigenvalues below
+    # 9 eps |W|_2 are zero within rounding, so the radius is exactly 0 (not ~1e-7).
+    R = random_rotation(np.random.default_rng(3))
+    W = R @ np.diag([0.0, 1.0, 10.0]) @ R.T
+    e = task_ellipsoid(0.5 * (W + W.T))
+    assert e.radii[0] == 0.0
+    np.testing.assert_allclose(e.radii[1:], [1.0, np.sqrt(10.0)], rtol=1e-12)
+    assert_same_axis(e.short_axis, R[:, 0])
 
 
 def test_bent_configuration_radii_are_sqrt_of_the_eigenvalues_used_by_the_measures():
@@ -88,7 +121,7 @@ def test_bent_configuration_radii_are_sqrt_of_the_eigenvalues_used_by_the_measur
 
 
 def test_task_ellipsoid_of_peg_in_hole_is_long_along_z():
-    e = task_ellipsoid(np.diag([1.0, 1.0, 10.0]))
+    e = task_ellipsoid(cram_configurations().weights("peg_in_hole").matrix)
     np.testing.assert_allclose(e.radii, [1.0, 1.0, np.sqrt(10.0)], rtol=1e-12)
     assert_same_axis(e.axes[:, 2], np.array([0.0, 0.0, 1.0]))
     assert_proper_rotation(e.axes)

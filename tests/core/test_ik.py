@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cram_teleop.core import measures
+from cram_teleop.core.configurations import cram_configurations
 from cram_teleop.core.ik import (
     DampingMeasure,
     IKParams,
@@ -24,7 +25,7 @@ from cram_teleop.core.transforms import pose_error, pose_matrix
 from cram_teleop.errors import InvalidInput
 
 ROBOT = load_robot()
-STRAIGHT = np.array([0.65] + [0.0] * 11)
+STRAIGHT = np.array(cram_configurations().q("straight"))
 
 
 def err_norm(T_target, q):
@@ -121,7 +122,7 @@ def test_paper_null_space_vector_matches_eqs_23_24():
 def test_whim_ascent_raises_the_whim_without_moving_the_tip():
     q = np.array([0.65, 0.2, 0.1, -0.2, 0.1, 0.1, -0.1, 0.05, 0.1, -0.1, 0.1, 0.0])
     T = ROBOT.fk(q)
-    W = np.diag([1.0, 1.0, 10.0])
+    W = cram_configurations().weights("peg_in_hole").matrix
     params = IKParams(null_space=NullSpace.WHIM_ASCENT, alpha=0.05, W=W)
     block = lambda q: measures.jacobian_block(ROBOT.kinematics(q).J_base, ROBOT.is_revolute)
     before = measures.whim(block(q), W)
@@ -213,9 +214,35 @@ def test_solve_reports_result_fields_and_restarts():
 
 
 def test_step_bounds_brake_before_the_limit():
-    q = ROBOT.limits.q_max - 0.01
-    lo, hi = step_bounds(q, ROBOT.limits, 0.002, np.zeros(12))
-    assert np.all(hi <= 0.01) and np.all(lo <= 0) and np.all(hi >= 0)
+    """Near a limit the step is the largest one after which the joint can still stop.
+
+    With d left to the limit, a step dq taken in dt leaves the joint at speed dq/dt, which
+    needs (dq/dt)^2 / (2 a_max) to stop: the braking bound is the root of
+    dq + dq^2 / (2 a_max dt^2) = d. It binds (is below both d and v_max dt) inside
+    d < v_max^2 / (2 a_max) + v_max dt; q is put at half that from each limit, with no
+    previous step (no acceleration box) and then coasting at the braking bound itself (the
+    acceleration box contains it). Catches the braking constraint removed or mis-derived:
+    without it the bound is min(d, v_max dt), well above the root.
+    """
+    lim = ROBOT.limits
+    dt = 0.002
+    vdt, adt2 = lim.v_max * dt, lim.a_max * dt * dt
+    zone = vdt**2 / (2 * adt2) + vdt  # braking binds closer than this to a limit
+    q_hi, q_lo = lim.q_max - 0.5 * zone, lim.q_min + 0.5 * zone
+    d_hi, d_lo = lim.q_max - q_hi, q_lo - lim.q_min  # the distances as rounded in q
+
+    def root(d):  # of dq^2 / (2 adt2) + dq - d = 0, cancellation-free: 2d / (1 + sqrt(...))
+        return 2 * d / (1 + np.sqrt(1 + 2 * d / adt2))
+
+    assert np.all(root(d_hi) < 0.9 * np.minimum(d_hi, vdt))  # braking is the binding bound
+    # a sqrt, a division and a few products, each rounded: a few eps relative
+    rtol = 1e-14
+    for coasting in (False, True):
+        _, hi = step_bounds(q_hi, lim, dt, root(d_hi) if coasting else None)
+        np.testing.assert_allclose(hi, root(d_hi), rtol=rtol)
+        np.testing.assert_allclose(hi + hi**2 / (2 * adt2), d_hi, rtol=rtol)  # stops in time
+        lo, _ = step_bounds(q_lo, lim, dt, -root(d_lo) if coasting else None)
+        np.testing.assert_allclose(lo, -root(d_lo), rtol=rtol)
 
 
 def test_bad_params_are_refused():

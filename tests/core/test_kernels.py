@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -22,6 +23,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cram_teleop.core import _kernels
+from cram_teleop.core.configurations import cram_configurations
 from cram_teleop.core.ik import DampingMeasure, IKParams, NullSpace, ik_step
 from cram_teleop.core.limits import step_bounds
 from cram_teleop.core.robot import load_robot
@@ -138,6 +140,18 @@ PARAMS = [
 ]
 
 
+# Parity tolerance of the step. Both sides solve the same damped system of at most 6 x 6
+# (J_f J_f^T + lam I) y = rhs, each with a backward-stable method (Cholesky in the kernel,
+# numpy's LAPACK solve in the reference), so each step is within about n eps kappa ||dq|| of
+# the exact one: n <= 6, eps = 2.2e-16, kappa <= KAPPA_MAX for the random configurations
+# below (checked there; about 1.2e3 at most, 74 median). Twice that, for the two sides,
+# is STEP_RTOL = 2 * 6 * 2.2e-16 * 1.5e3 = 4e-12 relative to the largest |dq|. The sum
+# q + dq adds one rounding of q (|q| <= 2.1): 4 eps absolute. Seen: 1.3e-14 at most.
+KAPPA_MAX = 1.5e3
+STEP_RTOL = 2 * 6 * np.finfo(float).eps * KAPPA_MAX
+Q_ATOL = 4 * np.finfo(float).eps * 2.1
+
+
 def _compare(robot, q, T_goal, params, **kw):
     H = None
     if params.null_space is NullSpace.WHIM_ASCENT:
@@ -157,9 +171,16 @@ def _compare(robot, q, T_goal, params, **kw):
     else:
         assert got.measure == pytest.approx(value, abs=1e-11)
     assert got.saturated == saturated
-    np.testing.assert_allclose(got.dq, dq, atol=1e-9)
-    np.testing.assert_allclose(got.q, q_next, atol=1e-9)
+    dq_scale = max(float(np.abs(dq).max()), 1e-3)  # a step of zero is compared at 1 mm
+    np.testing.assert_allclose(got.dq, dq, rtol=0, atol=STEP_RTOL * dq_scale)
+    np.testing.assert_allclose(got.q, q_next, rtol=0, atol=STEP_RTOL * dq_scale + Q_ATOL)
     return got
+
+
+def _kappa(robot, q, lam) -> float:
+    """Condition number of the damped 6 x 6 system of the unsaturated step at q."""
+    J = robot.kinematics(q)[1]
+    return float(np.linalg.cond(J @ J.T + lam * np.eye(6)))
 
 
 @pytest.mark.parametrize("params", PARAMS, ids=lambda p: f"{p.damping.value}-{p.null_space.value}")
@@ -169,11 +190,48 @@ def test_step_matches_the_numpy_reference(params):
     for _ in range(60):
         q = ROBOT.random_q(rng)
         T_goal = ROBOT.fk(ROBOT.random_q(rng)).copy()
-        _compare(ROBOT, q, T_goal, params)
+        r = _compare(ROBOT, q, T_goal, params)
+        if not r.saturated:  # the tolerance's premise (saturated steps drop columns)
+            assert _kappa(ROBOT, q, r.lam) <= KAPPA_MAX
         dq_prev = rng.uniform(-1, 1, ROBOT.n) * ROBOT.limits.v_max * 0.002
         r = _compare(ROBOT, q, T_goal, params, dt=0.002, dq_prev=dq_prev)
         saturated += r.saturated > 0
     assert saturated > 10, "the targets must exercise the saturation re-solve"
+
+
+@pytest.mark.parametrize("params", PARAMS, ids=lambda p: f"{p.damping.value}-{p.null_space.value}")
+def test_steps_stay_in_the_limits_and_the_box_and_reduce_the_error(params):
+    """Beside parity (the reference is a port of the same design), properties of its own:
+    every step stays inside the joint limits and, at 500 Hz, inside the box of `step_bounds`
+    for its previous step; on targets a short way off, untimed steps of the same damping
+    without the null-space term reduce the pose error at every step (a box clip per joint
+    may turn a timed step away from descent, and the null-space term, under damping, trades
+    some task error for its own objective).
+    Catches a kernel and a reference wrong in the same way (a sign, a dropped clip)."""
+    from cram_teleop.core.transforms import pose_error
+
+    rng = np.random.default_rng(19)
+    lim = ROBOT.limits
+    for _ in range(6):
+        q = ROBOT.random_q(rng) * 0.6 + 0.4 * lim.q_centre
+        q_goal = np.clip(q + rng.normal(0, 0.1, ROBOT.n), lim.q_min, lim.q_max)
+        T_goal = ROBOT.fk(q_goal).copy()
+        q0, dq_prev = q, np.zeros(ROBOT.n)
+        for _step in range(40):  # at 500 Hz: the box of limits, speed and acceleration
+            lo, hi = step_bounds(q, lim, 0.002, dq_prev)
+            r = ik_step(ROBOT, q, T_goal, params, dt=0.002, dq_prev=dq_prev)
+            assert lim.contains(r.q)
+            assert np.all(r.dq >= lo) and np.all(r.dq <= hi)
+            q, dq_prev = r.q, r.dq
+        q, prev = q0, np.inf
+        task_only = dataclasses.replace(params, null_space=NullSpace.NONE)
+        for _step in range(15):  # untimed full steps: the damped step descends
+            r = ik_step(ROBOT, q, T_goal, task_only)
+            assert lim.contains(r.q)
+            e = pose_error(T_goal, ROBOT.fk(r.q))
+            now = float(np.linalg.norm(e[:3]) + np.linalg.norm(e[3:]))
+            assert now < prev or now < 1e-9, f"error rose from {prev} to {now}"
+            q, prev = r.q, now
 
 
 def test_step_matches_the_reference_on_another_robot(tilted):
@@ -186,7 +244,7 @@ def test_step_matches_the_reference_on_another_robot(tilted):
 
 
 def test_step_matches_the_reference_at_the_straight_singular_start():
-    q = np.array([0.65] + [0.0] * 11)
+    q = np.array(cram_configurations().q("straight"))
     T_goal = ROBOT.fk(np.array([0.65] + [0.2] * 11)).copy()
     for params in (IKParams(), IKParams(damping=DampingMeasure.NONE)):  # undamped: lstsq
         r = _compare(ROBOT, q, T_goal, params)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from cram_teleop.core import measures
+from cram_teleop.core.configurations import cram_configurations
 from cram_teleop.core.robot import load_robot
 
 ROBOT = load_robot()
@@ -42,7 +43,7 @@ def test_gradient_matches_finite_differences(seed, which):
 
 
 def test_gradient_is_finite_at_the_straight_singular_pose():
-    q = np.array([0.65] + [0.0] * 11)
+    q = np.array(cram_configurations().q("straight"))
     g = measures.harmonic_isotropy_gradient(block(q), dblock(q))
     assert np.all(np.isfinite(g))
     gw = measures.whim_gradient(block(q), W, dblock(q))

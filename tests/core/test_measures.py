@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from cram_teleop.core import measures
+from cram_teleop.core.configurations import cram_configurations
 from cram_teleop.core.measures import (
     Measures,
     all_measures,
@@ -33,7 +34,7 @@ from cram_teleop.core.measures import (
 
 SCALE_FREE = (lci, isotropy, harmonic_isotropy)  # bounded in [0, 1]
 UNWEIGHTED = (yoshikawa, lci, isotropy, hmmi, harmonic_isotropy)
-W_PEG = np.diag([1.0, 1.0, 10.0])  # eq. (19)
+W_PEG = cram_configurations().weights("peg_in_hole").matrix  # eq. (19)
 BOUND = 1.0 + 1e-12  # rounding allowance on the upper bound 1
 SEEDS = st.integers(0, 2**32 - 1)
 

@@ -181,8 +181,12 @@ def test_server_health_checks_name_a_path_the_api_serves(model):
 
 
 def api_app():
-    """The real FastAPI app (`create_app`), with a stand-in for the controller."""
-    api = pytest.importorskip("cram_teleop.adapters.api")
+    """The real FastAPI app (`create_app`), with a stand-in for the controller.
+
+    Imported directly: the API is part of this project, so a broken import must fail the
+    health-check test, not skip it.
+    """
+    from cram_teleop.adapters import api
     from cram_teleop.control.lease import ControlLease
     from cram_teleop.core.robot import load_robot
 

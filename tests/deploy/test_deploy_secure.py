@@ -29,11 +29,11 @@ from deploy_helpers import (
     rogue_command,
     rogue_state,
     run_check,
+    start_topology,
     state_recorder,
     wait_until,
 )
 
-from conftest import start_topology
 from cram_teleop.adapters.bus import BusError, open_session
 
 pytestmark = pytest.mark.slow

@@ -26,10 +26,10 @@ from deploy_helpers import (
     read_env_file,
     rogue_command,
     run_check,
+    start_topology,
     wait_until,
 )
 
-from conftest import start_topology
 from cram_teleop.adapters.bus import open_session
 
 pytestmark = pytest.mark.slow

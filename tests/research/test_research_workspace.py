@@ -7,9 +7,10 @@ import pytest
 
 from cram_teleop import cli
 from cram_teleop.core import measures
+from cram_teleop.core.configurations import cram_configurations
 from cram_teleop.research.workspace import batch_kinematics, save_map, workspace_map
 
-W = np.diag([1.0, 1.0, 10.0])
+W = cram_configurations().weights("peg_in_hole").matrix
 
 
 def test_batch_kinematics_matches_pinocchio(research_robot):

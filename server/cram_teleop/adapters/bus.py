@@ -9,7 +9,9 @@ The only adapter that imports `zenoh`. Key expressions, with `<id>` the robot id
 
 Publishers use `CongestionControl.DROP` (a `put` never blocks on a slow or hung peer: a
 control loop must not stall on the bus), `express=True` (no batching delay) and
-`Priority.REAL_TIME`. Payloads are `cram_teleop.adapters.wire` version 1.
+`Priority.REAL_TIME`. Payloads are `cram_teleop.adapters.wire` version 1. States carry
+Zenoh's source info (the publisher's id and the seq), so that a receiver can tell two
+publishers on the state key apart (`on_state(..., with_source=True)`).
 
 Callbacks given to `JointBus.on_command`, `on_state` and `watch_alive` run in Zenoh's own
 threads: they must only validate and hand the message over (e.g. put it into a one-slot
@@ -41,6 +43,7 @@ __all__ = [
     "build_config",
     "keys",
     "open_session",
+    "sample_source",
 ]
 
 log = logging.getLogger(__name__)
@@ -191,6 +194,18 @@ def open_session(
 
 
 # --- the joint bus -------------------------------------------------------------------------
+
+
+def sample_source(sample: zenoh.Sample) -> str | None:
+    """The id of the publisher that sent `sample`, "<zenoh id>/<entity id>", or None.
+
+    Zenoh carries it only when the publisher attaches it (`put(..., source_info=...)`, as
+    `JointBus.publish_state` does); it is not authenticated.
+    """
+    info = sample.source_info
+    if info is None or info.source_id is None:
+        return None
+    return f"{info.source_id.zid}/{info.source_id.eid}"
 
 
 class _Counter:
@@ -352,7 +367,7 @@ class JointBus:
         self._check_size(payload, self._state_size)
         if self._state_pub is None:
             self._state_pub = self._publisher(self.keys.state)
-        self._state_pub.put(payload)
+        self._state_pub.put(payload, source_info=zenoh.SourceInfo(self._state_pub.id, seq))
         self._state_seq = seq
         return seq
 
@@ -364,7 +379,9 @@ class JointBus:
                 raise BusError("the joint bus is closed")
             self._declared.append(declare())
 
-    def _subscribe(self, key: str, decode: Callable, callback: Callable) -> None:
+    def _subscribe(
+        self, key: str, decode: Callable, callback: Callable, with_source: bool = False
+    ) -> None:
         n = self.n
 
         def handler(sample: zenoh.Sample) -> None:
@@ -378,7 +395,10 @@ class JointBus:
                 log.log(level, "dropped malformed payload on %s (%d so far): %s", key, count, exc)
                 return
             try:
-                callback(msg)
+                if with_source:
+                    callback(msg, sample_source(sample))
+                else:
+                    callback(msg)
             except Exception:  # zenoh would swallow it; make it visible
                 log.exception("callback for %s raised", key)
 
@@ -391,12 +411,15 @@ class JointBus:
         """
         self._subscribe(self.keys.command, wire.decode_command, callback)
 
-    def on_state(self, callback: Callable[[wire.JointState], None]) -> None:
+    def on_state(self, callback: Callable, *, with_source: bool = False) -> None:
         """Call `callback(state)` for every well-formed state with n joints.
+
+        With `with_source`, `callback(state, source)`: `source` is the publisher's id
+        (`sample_source`), or None when the publisher attached none.
 
         Runs in a Zenoh thread: the callback must only validate and hand over.
         """
-        self._subscribe(self.keys.state, wire.decode_state, callback)
+        self._subscribe(self.keys.state, wire.decode_state, callback, with_source)
 
     # --- liveliness --------------------------------------------------------------------
 

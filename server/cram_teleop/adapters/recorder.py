@@ -1,8 +1,9 @@
 """Session recording to MCAP: every controller tick, in a writer thread; and reading it back.
 
-The one adapter around the `mcap` library. One file per session, JSON messages on channels
-with JSON Schemas (`jsonschema` / `json`), so Foxglove opens a file as it is. Channels
-(docs/research.md has the full format):
+The one adapter around the `mcap` library. One file per session; format 3 writes `/cram/tick`
+and `/cram/status` in protobuf (`cram_teleop.adapters.recording_channels`) and the rare
+channels in JSON with JSON Schemas, so Foxglove opens a file as it is (``encoding="json"``:
+format 2, all JSON). Channels (docs/research.md has the full format):
 
 =================  ====================================================================
 ``/cram/session``  once, at the start: format version, robot (URDF, its SHA-256, limits),
@@ -13,13 +14,38 @@ with JSON Schemas (`jsonschema` / `json`), so Foxglove opens a file as it is. Ch
                    consumed (new target / twist / joint jog with receive time and source,
                    measured state, drive liveliness, events): what replay feeds back; and
                    the command it produced (position, velocity, flags)
-``/cram/status``   per tick: `Status.to_json` (target, q, pose, all measures, λ, errors,
-                   code); non-finite numbers become ``null``
+``/cram/status``   every `status_every` ticks and at every change (format 2: every
+                   tick): `Status.to_json` (target, q, pose, all measures, λ, errors,
+                   code); non-finite numbers become ``null``; its schema is derived
+                   from `Status` (format version 2; version 1 files read the same)
+``/cram/event``    each safety transition when it happens (`Transition.to_json`: kind,
+                   tick, time, reason, source): controller start, stop, enable, drive
+                   lost and back, fault, configuration change
 ``/cram/recorder`` a few times a second and at the end: ticks written, dropped, flushed
+``/tf``            format 3, on the ticks a status is due every `status_every`: the link
+                   transforms, ``ee`` and ``target`` (``foxglove.FrameTransforms``, protobuf)
 =================  ====================================================================
 
-Floats are written by Python's `json` (shortest repr), so every value read back is the same
-float, bit for bit: the basis of bit-exact replay.
+Each file also has the URDF as an attachment ``cram.urdf`` (for Foxglove's 3D panel).
+
+``/cram/event`` and the session's ``start_stopped`` were added within format version 1:
+older files have neither and read as having no events and a start without the stop latched.
+
+Floats are written as their 8 bytes (protobuf `double`; format 2: Python's `json` shortest
+repr), so every value read back is the same float, bit for bit: the basis of bit-exact replay.
+The encodings and schemas are in `cram_teleop.adapters.recording_format` (JSON) and
+`recording_channels` (protobuf), the reading in `cram_teleop.adapters.recording_reader` (the
+JSON ones and the reading re-exported here).
+
+Bounded on disk and in memory: a file that grows past `max_file_bytes`, or reaches
+`max_file_chunks` chunks (the writer holds an index entry per chunk until the file is
+closed), is closed (with its summary) and the session goes on in a new file, which starts
+again with the session message (``part`` 2, 3, ..., ``previous`` file, the commanded joint
+vector of the last tick as ``q_initial``) and the configuration in force. After each new
+file, the oldest ``session-*.mcap`` files of the folder are deleted until the others take at
+most ``max_total_bytes - max_file_bytes``, so the folder stays within ``max_total_bytes``.
+Only the first part of a session replays from tick 1; a later part starts mid-session
+(replay warns so).
 
 Never blocking the loop: `SessionRecorder.on_tick` (a `ControlLoop` tick hook, run in the loop
 thread) only appends the tick's (already immutable) objects to a bounded deque and counts what
@@ -33,41 +59,47 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import copy
-import dataclasses
 import datetime as _dt
-import enum
-import hashlib
 import json
 import logging
-import math
 import os
-import struct
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
-import numpy as np
-from mcap.exceptions import McapError
-from mcap.records import Channel, Chunk, Footer, Message, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from cram_teleop.control.config import ControllerConfig
-from cram_teleop.control.controller import (
-    Command,
-    Controller,
-    Event,
-    EventKind,
-    MeasuredState,
-    Status,
-    TickInputs,
+from cram_teleop.adapters import recording_channels, recording_foxglove, recording_proto
+from cram_teleop.adapters.recording_format import (
+    FORMAT,
+    FORMAT_VERSION,
+    SCHEMA_NAMES,
+    SCHEMAS,
+    TOPICS,
+    RecordingError,
+    command_to_json,
+    config_from_json,
+    finite_json,
+    floats,
+    json_default,
+    robot_info,
+    status_to_json,
+    tick_inputs_from_json,
+    tick_inputs_to_json,
 )
-from cram_teleop.core.inputs import JointJog, PoseTarget, TwistJog
-from cram_teleop.core.robot import Robot
-from cram_teleop.errors import CramError
+from cram_teleop.adapters.recording_reader import (
+    RecordedTick,
+    Recording,
+    iter_messages,
+    read_recording,
+)
+from cram_teleop.control.config import ControllerConfig
+from cram_teleop.control.controller import Controller
+from cram_teleop.control.messages import Command, TickInputs
+from cram_teleop.control.status import Status
+from cram_teleop.control.transitions import Transition
+from cram_teleop.core.frame_tree import FrameTree
 
 __all__ = [
     "FORMAT",
@@ -82,6 +114,7 @@ __all__ = [
     "finite_json",
     "iter_messages",
     "new_session_path",
+    "prune_recordings",
     "read_recording",
     "robot_info",
     "status_to_json",
@@ -91,363 +124,24 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-FORMAT = "cram-teleop-session"
-FORMAT_VERSION = 1
-TOPICS = {
-    "session": "/cram/session",
-    "config": "/cram/config",
-    "tick": "/cram/tick",
-    "status": "/cram/status",
-    "recorder": "/cram/recorder",
-}
 DEFAULT_QUEUE_TICKS = 5000  # 10 s at 500 Hz
+DEFAULT_STATUS_EVERY = 10
+"""Format 3 writes `/cram/status` every this many ticks (50 Hz at 500 Hz, 100 Hz at 1 kHz)
+and on every tick whose code, activity, mode or flags differ from the tick before: replay
+recomputes every tick's status from `/cram/tick`, so the file keeps only what a plot needs."""
+ENCODINGS = ("protobuf", "json")
 DEFAULT_FLUSH_INTERVAL_S = 0.25
 DEFAULT_CHUNK_BYTES = 256 * 1024
-
-
-class RecordingError(CramError):
-    """A file is not a readable CRAM session recording."""
-
-
-# --- JSON encodings ------------------------------------------------------------------------
-
-
-def finite_json(value: Any) -> Any:
-    """`value` with every non-finite float replaced by None (strict JSON, as Foxglove wants)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: finite_json(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [finite_json(v) for v in value]
-    return value
-
-
-_STATUS_FLOATS = ("time", "lambda", "error_position", "error_rotation")
-
-
-def status_to_json(status: Status) -> dict:
-    """`Status.to_json` with its non-finite numbers (NaN errors when not tracking, ...) as
-    None. Only the scalar fields can be non-finite: joint vectors, poses and targets are
-    finite by construction (validated inputs, clipped commands)."""
-    d = status.to_json()
-    for key in _STATUS_FLOATS:
-        if not math.isfinite(d[key]):
-            d[key] = None
-    m = d["measures"]
-    if m is not None:
-        for key, value in m.items():
-            if not math.isfinite(value):
-                m[key] = None
-    return d
-
-
-def _json_default(value: Any) -> Any:
-    """numpy values and str enums in event payloads (`ControllerConfig.patched` converts the
-    nested "ik" dict of a config event in place: W to an array, damping to an enum)."""
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, enum.Enum):
-        return value.value
-    raise TypeError(f"cannot record a {type(value).__name__} as JSON")
-
-
-def _floats(a) -> list[float]:
-    return np.asarray(a, dtype=float).tolist()
-
-
-def tick_inputs_to_json(inputs: TickInputs) -> dict:
-    """What the controller consumed in one tick, as JSON (the "inputs" of `/cram/tick`)."""
-    target = twist = joint_jog = measured = None
-    if inputs.target is not None:
-        t, at, source = inputs.target
-        target = {
-            "position": _floats(t.position),
-            "wxyz": _floats(t.wxyz),
-            "received_at": at,
-            "source": source,
-        }
-    if inputs.twist is not None:
-        j, at, source = inputs.twist
-        twist = {
-            "linear": _floats(j.linear),
-            "angular": _floats(j.angular),
-            "frame": j.frame,
-            "duration": j.duration,
-            "received_at": at,
-            "source": source,
-        }
-    if inputs.joint_jog is not None:
-        j, at, source = inputs.joint_jog
-        joint_jog = {
-            "velocity": _floats(j.velocity),
-            "duration": j.duration,
-            "received_at": at,
-            "source": source,
-        }
-    if inputs.measured is not None:
-        m = inputs.measured
-        measured = {
-            "position": _floats(m.position),
-            "seq": int(m.seq),
-            "received_at": m.received_at,
-            "flags": int(m.flags),
-        }
-    return {
-        "target": target,
-        "twist": twist,
-        "joint_jog": joint_jog,
-        "measured": measured,
-        "drive_alive": inputs.drive_alive,
-        "events": [
-            {"kind": e.kind.value, "config": e.config, "reason": e.reason, "source": e.source}
-            for e in inputs.events
-        ],
-    }
-
-
-def _array(values) -> np.ndarray:
-    a = np.array(values, dtype=float)
-    a.setflags(write=False)
-    return a
-
-
-def tick_inputs_from_json(d: dict) -> TickInputs:
-    """Rebuild the `TickInputs` of a tick exactly from its "inputs" JSON (values were
-    validated when recorded, so they are not re-normalised: that could change the last bit)."""
-    target = twist = joint_jog = measured = None
-    if (t := d.get("target")) is not None:
-        target = (
-            PoseTarget(_array(t["position"]), _array(t["wxyz"])),
-            t["received_at"],
-            t["source"],
-        )
-    if (j := d.get("twist")) is not None:
-        jog = TwistJog(_array(j["linear"]), _array(j["angular"]), j["frame"], j["duration"])
-        twist = (jog, j["received_at"], j["source"])
-    if (j := d.get("joint_jog")) is not None:
-        joint_jog = (JointJog(_array(j["velocity"]), j["duration"]), j["received_at"], j["source"])
-    if (m := d.get("measured")) is not None:
-        measured = MeasuredState(
-            np.array(m["position"], dtype=float), m["seq"], m["received_at"], m["flags"]
-        )
-    events = [
-        Event(EventKind(e["kind"]), e.get("config"), e.get("reason", ""), e.get("source", ""))
-        for e in d.get("events", ())
-    ]
-    return TickInputs(target, twist, joint_jog, measured, d.get("drive_alive"), events)
-
-
-def command_to_json(cmd: Command) -> dict:
-    """A command as JSON (the "command" of `/cram/tick`)."""
-    return {
-        "position": _floats(cmd.position),
-        "velocity": _floats(cmd.velocity),
-        "enabled": cmd.enabled,
-        "stop_latched": cmd.stop_latched,
-    }
-
-
-def config_from_json(robot: Robot, d: dict) -> ControllerConfig:
-    """The `ControllerConfig` of a recorded `to_json` dict, for `robot`.
-
-    Raises:
-        RecordingError: the rebuilt configuration does not give back the same JSON (a
-            field this version cannot set, or limits beyond this robot's drive).
-    """
-    try:
-        config = ControllerConfig.from_robot(robot).patched(copy.deepcopy(d))
-    except ValueError as exc:
-        raise RecordingError(f"recorded configuration not valid for this robot: {exc}") from exc
-    if config.to_json() != d:
-        raise RecordingError("recorded configuration cannot be rebuilt exactly")
-    return config
-
-
-def robot_info(robot: Robot, urdf: str | Path | None, ee_frame: str | None) -> dict:
-    """What the session channel says about the robot: enough to load it again and to check
-    that it is the same (SHA-256 of the URDF text; `urdf` None means CRAM's default)."""
-    from cram_teleop.core import description
-
-    path = Path(urdf) if urdf is not None else description.default_urdf_path()
-    try:
-        digest = hashlib.sha256(path.read_bytes()).hexdigest()
-    except OSError:
-        digest = None
-    lim = robot.limits
-    return {
-        "urdf": None if urdf is None else str(urdf),
-        "ee_frame": ee_frame,
-        "urdf_sha256": digest,
-        "n": robot.n,
-        "joint_names": list(robot.joint_names),
-        "is_revolute": robot.is_revolute.tolist(),
-        "q_min": _floats(lim.q_min),
-        "q_max": _floats(lim.q_max),
-        "v_max": _floats(lim.v_max),
-        "a_max": _floats(lim.a_max),
-    }
-
-
-# --- JSON Schemas of the channels (for Foxglove) ------------------------------------------
-
-_NUM = {"type": ["number", "null"]}
-_VEC = {"type": "array", "items": {"type": "number"}}
-_OBJ = "object"
-
-
-def _obj(props: dict, nullable: bool = False) -> dict:
-    return {"type": [_OBJ, "null"] if nullable else _OBJ, "properties": props}
-
-
-_POSE = _obj({"position": _VEC, "wxyz": _VEC})
-_SCHEMAS: dict[str, dict] = {
-    "session": _obj(
-        {
-            "format": {"type": "string"},
-            "format_version": {"type": "integer"},
-            "software_version": {"type": "string"},
-            "source": {"type": "string"},
-            "started_at_unix_s": {"type": "number"},
-            "clock_offset_s": {"type": "number"},
-            "rate_hz": {"type": "number"},
-            "q_initial": _VEC,
-            "enable_on_connect": {"type": "boolean"},
-            "robot": {"type": "object"},
-            "notes": {"type": "object"},
-        }
-    ),
-    "config": _obj(
-        {
-            "tick": {"type": "integer"},
-            "config_version": {"type": "integer"},
-            "config": {"type": "object"},
-        }
-    ),
-    "tick": _obj(
-        {
-            "tick": {"type": "integer"},
-            "now": {"type": "number"},
-            "inputs": _obj(
-                {
-                    "target": _obj(
-                        {
-                            "position": _VEC,
-                            "wxyz": _VEC,
-                            "received_at": {"type": "number"},
-                            "source": {"type": "string"},
-                        },
-                        nullable=True,
-                    ),
-                    "twist": _obj(
-                        {
-                            "linear": _VEC,
-                            "angular": _VEC,
-                            "frame": {"type": "string"},
-                            "duration": {"type": "number"},
-                            "received_at": {"type": "number"},
-                            "source": {"type": "string"},
-                        },
-                        nullable=True,
-                    ),
-                    "joint_jog": _obj(
-                        {
-                            "velocity": _VEC,
-                            "duration": {"type": "number"},
-                            "received_at": {"type": "number"},
-                            "source": {"type": "string"},
-                        },
-                        nullable=True,
-                    ),
-                    "measured": _obj(
-                        {
-                            "position": _VEC,
-                            "seq": {"type": "integer"},
-                            "received_at": {"type": "number"},
-                            "flags": {"type": "integer"},
-                        },
-                        nullable=True,
-                    ),
-                    "drive_alive": {"type": ["boolean", "null"]},
-                    "events": {
-                        "type": "array",
-                        "items": _obj(
-                            {
-                                "kind": {"type": "string"},
-                                "config": {"type": ["object", "null"]},
-                                "reason": {"type": "string"},
-                                "source": {"type": "string"},
-                            }
-                        ),
-                    },
-                }
-            ),
-            "command": _obj(
-                {
-                    "position": _VEC,
-                    "velocity": _VEC,
-                    "enabled": {"type": "boolean"},
-                    "stop_latched": {"type": "boolean"},
-                }
-            ),
-        }
-    ),
-    "status": _obj(
-        {
-            "tick": {"type": "integer"},
-            "time": {"type": "number"},
-            "code": {"type": "string"},
-            "mode": {"type": "string"},
-            "source": {"type": "string"},
-            "q_command": _VEC,
-            "q_measured": {"type": ["array", "null"], "items": {"type": "number"}},
-            "ee": _POSE,
-            "target": _obj({"position": _VEC, "wxyz": _VEC}, nullable=True),
-            "measures": _obj(
-                {
-                    k: _NUM
-                    for k in (
-                        "yoshikawa",
-                        "lci",
-                        "isotropy",
-                        "hmmi",
-                        "harmonic_isotropy",
-                        "whim",
-                    )
-                },
-                nullable=True,
-            ),
-            "lambda": _NUM,
-            "error_position": _NUM,
-            "error_rotation": _NUM,
-            "drive_connected": {"type": "boolean"},
-            "enabled": {"type": "boolean"},
-            "stop_latched": {"type": "boolean"},
-            "rejected": {"type": "integer"},
-            "last_rejection": {"type": "string"},
-            "config_version": {"type": "integer"},
-        }
-    ),
-    "recorder": _obj(
-        {
-            "written_ticks": {"type": "integer"},
-            "dropped_ticks": {"type": "integer"},
-            "flushed_ticks": {"type": "integer"},
-            "queue_high_water": {"type": "integer"},
-            "write_errors": {"type": "integer"},
-            "final": {"type": "boolean"},
-        }
-    ),
-}
-_SCHEMA_NAMES = {
-    "session": "cram.Session",
-    "config": "cram.ControllerConfig",
-    "tick": "cram.Tick",
-    "status": "cram.Status",
-    "recorder": "cram.RecorderStats",
-}
+MIB = 1024 * 1024
+DEFAULT_MAX_FILE_BYTES = 100 * MIB
+DEFAULT_MAX_TOTAL_BYTES = 1024 * MIB
+DEFAULT_MAX_FILE_CHUNKS = 4096
+"""The MCAP writer keeps an index entry of about 600 bytes per chunk of the open file until
+the file is closed (it goes into the summary), and the writer closes a chunk at every flush
+(4 a second): about 8 MB an hour of one file. This many chunks (about 17 min, 2.5 MB of
+index) close the file whatever `max_file_bytes` allows."""
+_MESSAGE_RECORD_BYTES = 31  # an MCAP message record around its data: opcode, length, header
+SESSION_GLOB = "session-*.mcap"
 
 
 # --- writing -------------------------------------------------------------------------------
@@ -466,6 +160,36 @@ def new_session_path(data_dir: str | Path, when: _dt.datetime | None = None) -> 
         path = data_dir / f"{stem}-{k}.mcap"
         k += 1
     return path
+
+
+def prune_recordings(
+    data_dir: str | Path, budget_bytes: int, keep: Path | None = None
+) -> list[Path]:
+    """Delete the oldest `session-*.mcap` files of `data_dir` (by modification time) until
+    the others (all but `keep`) take at most `budget_bytes`. Returns the deleted paths."""
+    files = []
+    for path in Path(data_dir).glob(SESSION_GLOB):
+        if keep is not None and path == keep:
+            continue
+        with contextlib.suppress(OSError):
+            st = path.stat()
+            files.append((st.st_mtime, path.name, path, st.st_size))
+    files.sort()
+    total = sum(f[3] for f in files)
+    deleted = []
+    for _, _, path, size in files:
+        if total <= budget_bytes:
+            break
+        try:
+            path.unlink()
+        except OSError:
+            log.warning("could not delete the old recording %s", path)
+            continue
+        total -= size
+        deleted.append(path)
+    if deleted:
+        log.info("deleted %d old recording(s) to stay within the disk cap", len(deleted))
+    return deleted
 
 
 class SessionRecorder:
@@ -493,6 +217,17 @@ class SessionRecorder:
             `ControlLoop`), else 0 (a simulated clock starting at 0).
         block_when_full: wait for room instead of dropping: for simulations that run faster
             than real time, never for a live loop.
+        max_file_bytes: a file past this size is closed and the session continues in a new
+            one (`new_session_path` in the same folder) [bytes]; None: never.
+        max_total_bytes: old `session-*.mcap` files in the folder are deleted (oldest
+            first) at the start and at every new file so that the folder stays within this
+            [bytes]; None: never. Must be at least `max_file_bytes`.
+        max_file_chunks: a file that has this many chunks is closed the same way: what
+            bounds the writer's in-memory chunk index (`DEFAULT_MAX_FILE_CHUNKS`).
+        encoding: "protobuf" (format version 3: `/cram/tick` and `/cram/status` in
+            protobuf) or "json" (format version 2, every message JSON, a status every tick).
+        status_every: format 3 writes a status every this many ticks and at every change
+            of code, activity, mode or flags (`DEFAULT_STATUS_EVERY`); 1: every tick.
     """
 
     def __init__(
@@ -509,12 +244,46 @@ class SessionRecorder:
         clock: Callable[[], float] = time.monotonic,
         clock_offset_s: float | None = None,
         block_when_full: bool = False,
+        max_file_bytes: int | None = None,
+        max_total_bytes: int | None = None,
+        max_file_chunks: int = DEFAULT_MAX_FILE_CHUNKS,
+        encoding: str = "protobuf",
+        status_every: int = DEFAULT_STATUS_EVERY,
     ) -> None:
-        if queue_ticks < 1 or not flush_interval_s > 0 or chunk_bytes < 1:
-            raise ValueError("queue_ticks, flush_interval_s and chunk_bytes must be positive")
+        if encoding not in ENCODINGS or status_every < 1:
+            raise ValueError(f"encoding must be one of {ENCODINGS}, status_every at least 1")
+        if queue_ticks < 1 or not flush_interval_s > 0 or chunk_bytes < 1 or max_file_chunks < 2:
+            raise ValueError(
+                "queue_ticks, flush_interval_s and chunk_bytes must be positive, "
+                "max_file_chunks at least 2"
+            )
+        if max_file_bytes is not None and max_file_bytes < 1:
+            raise ValueError("max_file_bytes must be positive")
+        if max_total_bytes is not None and max_total_bytes < (max_file_bytes or 1):
+            raise ValueError("max_total_bytes must be positive and at least max_file_bytes")
         self.path = Path(path)
+        self.paths = [self.path]
+        """Every file of this session so far, the current one last."""
+        self._max_file_bytes = max_file_bytes
+        self._max_file_chunks = int(max_file_chunks)
+        self._file_chunks = 0  # chunks the writer has closed in the current file
+        self._open_chunk_bytes = 0  # bytes of the chunk being built
+        self._max_total_bytes = max_total_bytes
+        self._last_config: ControllerConfig | None = None
+        self._last_tick = 0
+        self._last_q = None  # the newest command's position (n,)
+        self._proto = encoding == "protobuf"
+        self._status_every = int(status_every) if self._proto else 1
+        self._prev_status: Status | None = None
+        self._tick_encoder = recording_channels.TickEncoder(len(controller.q), json_default)
+        self._status_schema = recording_channels.status_schema(Status)
+        self._encode_status = recording_proto.compile_encoder(self._status_schema)
         self._controller = controller
         self._robot = robot
+        self._urdf = recording_foxglove.urdf_text(robot)  # attached to every file
+        self._tf = recording_foxglove.RobotTransforms(
+            FrameTree(controller.robot.model), controller.robot.ee_frame
+        )
         self._source = source
         self._notes = dict(notes or {})
         self._max = int(queue_ticks)
@@ -529,6 +298,7 @@ class SessionRecorder:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._config_version = 0
+        self._config_written = 0  # config_version of the newest configuration written
         self._closed = False
         self._file = None
         self._writer: Writer | None = None
@@ -548,45 +318,111 @@ class SessionRecorder:
         """Create the file, write the session and initial configuration, start the writer."""
         if self._writer is not None:
             raise RuntimeError("the recorder is already started")
+        ctrl = self._controller
+        self._open(ctrl.config, floats(ctrl.q), 0, self._clock())
+        self._thread = threading.Thread(target=self._run, name="cram-recorder", daemon=True)
+        self._thread.start()
+        return self
+
+    def _open(self, config: ControllerConfig, q: list[float], tick: int, now: float) -> None:
+        """Create `self.path`, write the session and configuration messages (the writer
+        thread calls this again for each new part)."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._prune()
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        compression = CompressionType.LZ4
+        self._file_chunks = self._open_chunk_bytes = 0
+        self._prev_status = None  # a new file starts with a status
+        # format 3: zstd (the mcap library's own dependency) packs the doubles about a third
+        # smaller than LZ4, for about a microsecond more per tick (bench/bench_recorder.py)
+        compression = CompressionType.ZSTD if self._proto else CompressionType.LZ4
         try:
             import lz4.frame  # noqa: F401
         except ImportError:
-            compression = CompressionType.NONE
+            compression = CompressionType.ZSTD
         self._writer = Writer(self._file, chunk_size=self._chunk_bytes, compression=compression)
         self._writer.start(profile="", library="cram-teleop recorder")
+        log_ns = self._log_ns(now)
+        if self._urdf is not None:  # for Foxglove's 3D panel, with /tf
+            self._writer.add_attachment(
+                log_ns,
+                log_ns,
+                recording_foxglove.URDF_ATTACHMENT,
+                recording_foxglove.URDF_MEDIA_TYPE,
+                self._urdf,
+            )
+        binary = {"tick": recording_channels.tick_schema(), "status": self._status_schema}
         for key, topic in TOPICS.items():
+            if self._proto and key in binary:
+                data = recording_proto.descriptor_set(binary[key])
+                schema = self._writer.register_schema(SCHEMA_NAMES[key], "protobuf", data)
+                self._channels[key] = self._writer.register_channel(topic, "protobuf", schema)
+                continue
             schema = self._writer.register_schema(
-                _SCHEMA_NAMES[key], "jsonschema", json.dumps(_SCHEMAS[key]).encode()
+                SCHEMA_NAMES[key], "jsonschema", json.dumps(SCHEMAS[key]).encode()
             )
             self._channels[key] = self._writer.register_channel(topic, "json", schema)
+        if self._proto:
+            data = recording_proto.descriptor_set(recording_foxglove.frame_transforms_schema())
+            schema = self._writer.register_schema(recording_foxglove.SCHEMA_NAME, "protobuf", data)
+            tf = self._writer.register_channel(recording_foxglove.TOPIC, "protobuf", schema)
+            self._channels["tf"] = tf
         from cram_teleop import __version__
 
         ctrl = self._controller
-        log_ns = self._log_ns(self._clock())
         session = {
             "format": FORMAT,
-            "format_version": FORMAT_VERSION,
+            "format_version": FORMAT_VERSION if self._proto else 2,
             "software_version": __version__,
             "source": self._source,
             "started_at_unix_s": time.time(),
             "clock_offset_s": self._offset,
-            "rate_hz": ctrl.config.rate_hz,
-            "q_initial": _floats(ctrl.q),
+            "rate_hz": config.rate_hz,
+            "q_initial": q,
             "enable_on_connect": bool(ctrl.enable_on_connect),
+            "start_stopped": bool(ctrl.started_stopped),
             "robot": self._robot,
             "notes": self._notes,
         }
-        self._write("session", log_ns, 0, session)
-        config = {"tick": 0, "config_version": 0, "config": ctrl.config.to_json()}
-        self._write("config", log_ns, 0, config)
+        if len(self.paths) > 1:
+            session["part"] = len(self.paths)
+            session["previous"] = self.paths[-2].name
+        self._write("session", log_ns, tick, session)
+        msg = {"tick": tick, "config_version": self._config_written, "config": config.to_json()}
+        self._write("config", log_ns, tick, msg)
+        self._last_config = config
         self._writer.add_metadata("cram-teleop", {"format": FORMAT, "source": self._source})
-        self._writer.flush()
-        self._thread = threading.Thread(target=self._run, name="cram-recorder", daemon=True)
-        self._thread.start()
-        return self
+        self._flush()
+
+    def _prune(self) -> None:
+        if self._max_total_bytes is not None:
+            budget = self._max_total_bytes - (self._max_file_bytes or 0)
+            prune_recordings(self.path.parent, budget, keep=self.path)
+
+    def _finish_file(self) -> None:
+        """Final statistics, the summary, and close the current file."""
+        self._write_stats(final=True)
+        self._writer.add_metadata(
+            "cram-teleop-recorder",
+            {"written_ticks": str(self.written_ticks), "dropped_ticks": str(self.dropped_ticks)},
+        )
+        self._writer.finish()
+        self._file.flush()
+        with contextlib.suppress(OSError):
+            os.fsync(self._file.fileno())
+        self._file.close()
+
+    def _rotate_if_full(self) -> None:
+        """Writer thread: go on in a new file once this one has reached max_file_bytes or
+        max_file_chunks."""
+        full_bytes = self._max_file_bytes is not None and self._file.tell() >= self._max_file_bytes
+        if not full_bytes and self._file_chunks < self._max_file_chunks:
+            return
+        self._finish_file()
+        self.path = new_session_path(self.path.parent)
+        self.paths.append(self.path)
+        log.info("recording continues in %s", self.path)
+        q = floats(self._last_q if self._last_q is not None else self._controller.q)
+        self._open(self._last_config, q, self._last_tick, self._last_ns / 1e9 - self._offset)
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Write everything queued, the final statistics and the summary; close the file."""
@@ -602,16 +438,7 @@ class SessionRecorder:
                     "the recorder's writer did not finish in %.0f s: %s", timeout_s, self.path
                 )
                 return
-        self._write_stats(final=True)
-        self._writer.add_metadata(
-            "cram-teleop-recorder",
-            {"written_ticks": str(self.written_ticks), "dropped_ticks": str(self.dropped_ticks)},
-        )
-        self._writer.finish()
-        self._file.flush()
-        with contextlib.suppress(OSError):
-            os.fsync(self._file.fileno())
-        self._file.close()
+        self._finish_file()
         self.flushed_ticks = self.written_ticks
 
     def __enter__(self) -> SessionRecorder:
@@ -644,17 +471,37 @@ class SessionRecorder:
         if len(q) > self.queue_high_water:
             self.queue_high_water = len(q)
 
+    def on_transition(self, transition: Transition) -> None:
+        """Transition sink (loop thread, or before the loop starts): queue it; never
+        dropped (transitions are rare)."""
+        if not self._closed:
+            self._queue.append(("event", transition))
+
     # --- the writer thread -------------------------------------------------------------
 
     def _log_ns(self, now: float) -> int:
         return max(0, round((now + self._offset) * 1e9))
 
-    def _write(self, key: str, log_ns: int, seq: int, msg: dict) -> None:
-        data = json.dumps(
-            msg, separators=(",", ":"), allow_nan=False, default=_json_default
-        ).encode()
+    def _write(self, key: str, log_ns: int, seq: int, msg: dict | bytes) -> None:
+        if isinstance(msg, bytes):
+            data = msg
+        else:
+            data = json.dumps(
+                msg, separators=(",", ":"), allow_nan=False, default=json_default
+            ).encode()
         self._writer.add_message(self._channels[key], log_ns, data, log_ns, seq)
         self._last_ns = max(self._last_ns, log_ns)
+        self._open_chunk_bytes += _MESSAGE_RECORD_BYTES + len(data)
+        if self._open_chunk_bytes > self._chunk_bytes:  # the writer has just closed the chunk
+            self._file_chunks += 1
+            self._open_chunk_bytes = 0
+
+    def _flush(self) -> None:
+        """Close the chunk being built (if any) and flush the file."""
+        self._writer.flush()
+        if self._open_chunk_bytes:
+            self._file_chunks += 1
+            self._open_chunk_bytes = 0
 
     def _write_item(self, item: tuple) -> None:
         if item[0] == "config":
@@ -665,19 +512,49 @@ class SessionRecorder:
                 "config": config.to_json(),
             }
             self._write("config", self._log_ns(status.time), status.tick, msg)
+            self._last_config, self._config_written = config, status.config_version
+            return
+        if item[0] == "event":
+            t = item[1]
+            self._write("event", self._log_ns(t.time), t.tick, finite_json(t.to_json()))
             return
         _, cmd, status, inputs = item
         ns = self._log_ns(status.time)
         k = status.tick
-        msg = {
-            "tick": k,
-            "now": status.time,
-            "inputs": tick_inputs_to_json(inputs),
-            "command": command_to_json(cmd),
-        }
-        self._write("tick", ns, k, msg)
-        self._write("status", ns, k, status_to_json(status))
+        if self._proto:
+            self._write("tick", ns, k, self._tick_encoder.encode(k, status.time, cmd, inputs))
+            if self._status_due(status):
+                data = self._encode_status(status_to_json(status))
+                self._write("status", ns, k, data)
+            if k % self._status_every == 0:  # 50 Hz at 500 Hz: the 3D panel's link poses
+                self._write("tf", ns, k, self._tf.encode(ns, cmd.position, status))
+            self._prev_status = status
+        else:
+            msg = {
+                "tick": k,
+                "now": status.time,
+                "inputs": tick_inputs_to_json(inputs),
+                "command": command_to_json(cmd),
+            }
+            self._write("tick", ns, k, msg)
+            self._write("status", ns, k, status_to_json(status))
         self.written_ticks += 1
+        self._last_tick = k
+        self._last_q = cmd.position
+
+    def _status_due(self, status: Status) -> bool:
+        """Format 3: every `status_every` ticks, the first of a file, and every change."""
+        p = self._prev_status
+        return (
+            status.tick % self._status_every == 0
+            or p is None
+            or p.code is not status.code
+            or p.activity is not status.activity
+            or p.mode is not status.mode
+            or (p.enabled, p.stop_latched, p.drive_connected, p.config_version)
+            != (status.enabled, status.stop_latched, status.drive_connected, status.config_version)
+            or p.conditions != status.conditions
+        )
 
     def _write_stats(self, final: bool = False) -> None:
         msg = {
@@ -690,7 +567,7 @@ class SessionRecorder:
         }
         try:
             self._write("recorder", self._last_ns, 0, msg)  # in time order with the ticks
-            self._writer.flush()
+            self._flush()
             self.flushed_ticks = self.written_ticks
         except Exception:
             self.write_errors += 1
@@ -712,6 +589,7 @@ class SessionRecorder:
                 continue
             try:
                 self._write_item(item)
+                self._rotate_if_full()
             except Exception:
                 self.write_errors += 1
                 if self.write_errors <= 3:
@@ -720,142 +598,3 @@ class SessionRecorder:
                 self._write_stats()
                 next_flush = time.monotonic() + self._flush_interval
             time.sleep(0)  # hand the GIL to the loop thread if it is waiting for it
-
-
-# --- reading -------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass
-class RecordedTick:
-    """One recorded tick: the decoded "inputs" and "command" of `/cram/tick`, and
-    `/cram/status`."""
-
-    tick: int
-    now: float
-    inputs: dict
-    command: dict | None = None
-    status: dict | None = None
-
-
-@dataclasses.dataclass
-class Recording:
-    """A session read back.
-
-    Attributes:
-        path: the file.
-        session: the `/cram/session` message.
-        configs: the `/cram/config` messages, in order (the first is the initial one).
-        ticks: the ticks, in tick order (those with both a tick and a status message).
-        stats: the last `/cram/recorder` message, or None.
-        truncated: the file ends before its footer (the writer was killed); everything up to
-            the last complete chunk is here.
-        messages: number of messages read.
-    """
-
-    path: Path
-    session: dict
-    configs: list[dict]
-    ticks: list[RecordedTick]
-    stats: dict | None
-    truncated: bool
-    messages: int
-
-    def missing_ticks(self) -> list[int]:
-        """Tick numbers absent between the first and the last recorded tick."""
-        if not self.ticks:
-            return []
-        have = {t.tick for t in self.ticks}
-        return [k for k in range(self.ticks[0].tick, self.ticks[-1].tick + 1) if k not in have]
-
-
-_READ_ERRORS = (McapError, EOFError, struct.error, ValueError, RuntimeError, OSError)
-
-
-def iter_messages(path: str | Path, state: dict | None = None) -> Iterator[tuple[str, int, dict]]:
-    """(topic, log time [ns], decoded JSON) of every message, in file order.
-
-    Reads the file as a stream, chunk by chunk, checking each chunk's CRC, so a file whose
-    writer was killed reads up to its last complete chunk. With `state` (a dict), sets
-    `state["truncated"]` to whether the footer was missing or the tail damaged.
-    """
-    state = {} if state is None else state
-    state["truncated"] = True
-    channels: dict[int, Channel] = {}
-    with open(path, "rb") as f:
-        reader = StreamReader(f, emit_chunks=True, validate_crcs=False)
-        records = reader.records
-        while True:
-            try:
-                record = next(records)
-                inner = (
-                    breakup_chunk(record, validate_crc=True)
-                    if isinstance(record, Chunk)
-                    else [record]
-                )
-            except StopIteration:
-                break
-            except _READ_ERRORS:  # cut short or damaged: stop at the last whole record
-                state["truncated"] = True
-                return
-            for r in inner:
-                if isinstance(r, Channel):
-                    channels[r.id] = r
-                elif isinstance(r, Message):
-                    ch = channels.get(r.channel_id)
-                    if ch is None or ch.message_encoding != "json":
-                        continue
-                    try:
-                        msg = json.loads(r.data)
-                    except ValueError:
-                        continue
-                    yield ch.topic, r.log_time, msg
-                elif isinstance(r, Footer):
-                    state["truncated"] = False
-                elif isinstance(r, Schema):
-                    pass
-
-
-def read_recording(path: str | Path) -> Recording:
-    """Read a session file (complete, or cut short by a kill).
-
-    Raises:
-        RecordingError: not an MCAP file, or no CRAM session message in it.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise RecordingError(f"no such file: {path}")
-    with open(path, "rb") as f:
-        if f.read(8) != b"\x89MCAP0\r\n":
-            raise RecordingError(f"{path}: not an MCAP file")
-    state: dict = {}
-    session = None
-    configs: list[dict] = []
-    ticks: dict[int, RecordedTick] = {}
-    stats = None
-    n = 0
-    rev = {v: k for k, v in TOPICS.items()}
-    for topic, _, msg in iter_messages(path, state):
-        n += 1
-        key = rev.get(topic)
-        if key == "session":
-            session = msg
-        elif key == "config":
-            configs.append(msg)
-        elif key == "tick":
-            t = ticks.setdefault(msg["tick"], RecordedTick(msg["tick"], msg["now"], {}))
-            t.now, t.inputs, t.command = msg["now"], msg["inputs"], msg["command"]
-        elif key == "status":
-            t = ticks.setdefault(msg["tick"], RecordedTick(msg["tick"], msg["time"], {}))
-            t.status = msg
-        elif key == "recorder":
-            stats = msg
-    if session is None or session.get("format") != FORMAT:
-        raise RecordingError(f"{path}: no {FORMAT} session message (not a CRAM recording?)")
-    if session.get("format_version", 0) > FORMAT_VERSION:
-        raise RecordingError(
-            f"{path}: format version {session['format_version']} is newer than this "
-            f"software reads ({FORMAT_VERSION})"
-        )
-    # a tick is complete with both its messages (a kill can separate the two)
-    ordered = [ticks[k] for k in sorted(ticks) if ticks[k].command is not None and ticks[k].status]
-    return Recording(path, session, configs, ordered, stats, state["truncated"], n)

@@ -2,7 +2,8 @@
 
 Started and supervised by `cram-teleop serve`; can also run alone (`cram-teleop controller`),
 for example on the robot's computer while the web side runs elsewhere. Wiring and lifetime
-only: open the session, declare, start the loop; stop in reverse.
+only, inside the process harness (`app.harness`: settings, logging, signals, real-time
+priority, session): declare, start the loop; stop in reverse.
 """
 
 from __future__ import annotations
@@ -11,22 +12,27 @@ import argparse
 import logging
 import sys
 import threading
-import time
+from typing import NamedTuple
 
 import numpy as np
 
-from cram_teleop.adapters.bus import JointBus, open_session
+from cram_teleop.adapters.bus import JointBus
 from cram_teleop.adapters.ctrl_bus import ControllerEndpoint
-from cram_teleop.app.settings import (
-    ControllerSettings,
-    add_controller_arguments,
-    settings_from_args,
-)
-from cram_teleop.app.signals import stop_on_signals
+from cram_teleop.app.flags import add_controller_arguments
+from cram_teleop.app.harness import freeze_startup_heap, join_bus, run_process
+from cram_teleop.app.settings import ControllerSettings, settings_from_args
 from cram_teleop.control.config import ControllerConfig
 from cram_teleop.control.controller import Controller
-from cram_teleop.control.loop import ControlLoop, try_realtime_priority
-from cram_teleop.core.robot import load_robot
+from cram_teleop.control.loop import ControlLoop
+from cram_teleop.control.transitions import TransitionKind
+from cram_teleop.core.collision import (
+    CollisionChecker,
+    StartInCollision,
+    load_environment,
+    parse_environment,
+)
+from cram_teleop.core.robot import Robot, load_robot
+from cram_teleop.errors import CramError, InvalidInput
 
 log = logging.getLogger("cram_teleop.controller")
 
@@ -35,59 +41,165 @@ GIL_SWITCH_INTERVAL_S = 0.0002
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_controller_arguments(parser)
+    parser.add_argument(
+        "--restarted",
+        action="store_true",
+        default=argparse.SUPPRESS,
+        help="this start replaces a controller that died (serve's supervisor passes it): "
+        "start with the stop latched, no enable on connect",
+    )
+
+
+def load_checker(settings: ControllerSettings, robot: Robot) -> CollisionChecker | None:
+    """The pairs of `robot` and `settings.environment` (None without an environment).
+
+    Raises:
+        InvalidInput: the file cannot be read or is no valid environment (malformed URDF, a
+            missing mesh, a non-finite or non-positive size, ...); the message names the
+            file and the problem.
+    """
+    path = settings.environment
+    if path is None:
+        return None
+    try:
+        return CollisionChecker(robot, load_environment(path), urdf_path=settings.urdf)
+    except CramError as exc:
+        raise InvalidInput(f"--environment {path}: {exc}") from exc
+
+
+def checker_builder(settings: ControllerSettings):
+    """`build(urdf_text)`: the checker of an environment sent over the bus (None: no
+    environment), primitives only, on a robot of its own (built in the endpoint's worker
+    thread, never sharing the loop's Pinocchio data).
+
+    Raises (from the returned function):
+        InvalidInput: the text is no valid environment, or it overlaps the rail.
+    """
+
+    def build(urdf: str | None) -> CollisionChecker | None:
+        if urdf is None:
+            return None
+        environment = parse_environment(urdf, source="environment", allow_meshes=False)
+        robot = load_robot(settings.urdf, settings.ee_frame) if settings.urdf else load_robot()
+        return CollisionChecker(robot, environment, urdf_path=settings.urdf)
+
+    return build
 
 
 def build_controller(settings: ControllerSettings) -> Controller:
-    """The controller for `settings` (CRAM unless a URDF is configured)."""
+    """The controller for `settings` (CRAM unless a URDF is configured).
+
+    Raises:
+        InvalidInput: a bad environment file, or a start configuration in collision with it
+            (nearer than the security distance); the message names the file and the problem.
+    """
     robot = load_robot(settings.urdf, settings.ee_frame) if settings.urdf else load_robot()
-    config = ControllerConfig.from_robot(robot, rate_hz=settings.rate_hz)
+    config = ControllerConfig.from_robot(
+        robot,
+        rate_hz=settings.rate_hz,
+        ee_speed_cap=settings.ee_speed_cap,
+        ee_angular_speed_cap=settings.ee_angular_speed_cap,
+    )
     q0 = np.asarray(settings.initial_q, dtype=float)
-    return Controller(robot, config, q0, enable_on_connect=settings.enable_on_connect)
+    checker = load_checker(settings, robot)
+    try:
+        return Controller(
+            robot,
+            config,
+            q0,
+            enable_on_connect=settings.enable_on_connect and not settings.restarted,
+            stopped=settings.restarted,
+            checker=checker,
+        )
+    except StartInCollision as exc:
+        raise InvalidInput(f"--environment {settings.environment}: {exc}") from exc
+
+
+class Prepared(NamedTuple):
+    """What the controller process checks before it starts (a failure exits with 2)."""
+
+    settings: ControllerSettings
+    controller: Controller
+
+
+def prepare(settings: ControllerSettings) -> Prepared:
+    """The settings and the controller they build (the environment loaded and checked)."""
+    return Prepared(settings, build_controller(settings))
 
 
 def start_recorder(settings: ControllerSettings, controller: Controller):
     """A started `SessionRecorder` writing a new file in `settings.data_dir`."""
-    from cram_teleop.adapters.recorder import SessionRecorder, new_session_path, robot_info
+    from cram_teleop.adapters.recorder import MIB, SessionRecorder, new_session_path, robot_info
 
     path = new_session_path(settings.data_dir)
     info = robot_info(controller.robot, settings.urdf, settings.ee_frame)
-    recorder = SessionRecorder(path, controller, info, notes={"robot_id": settings.robot_id})
+    recorder = SessionRecorder(
+        path,
+        controller,
+        info,
+        notes={"robot_id": settings.robot_id},
+        max_file_bytes=round(settings.record_max_file_mib * MIB),
+        max_total_bytes=round(settings.record_max_total_mib * MIB),
+    )
     log.info("recording the session to %s", path)
     return recorder.start()
 
 
-def serve_controller(settings: ControllerSettings, stop: threading.Event, ready=None) -> int:
-    """Run the controller until `stop` is set. Returns an exit code."""
-    controller = build_controller(settings)
+def start_reason(settings: ControllerSettings) -> str:
+    """How this controller starts, in words (logged and recorded)."""
+    if settings.restarted:
+        return "restarted after the previous controller died: stopped until an explicit enable"
+    if settings.enable_on_connect:
+        return "first start: enables when the drive is first seen (enable_on_connect)"
+    return "first start: waits for an explicit enable"
+
+
+def serve_controller(
+    settings: ControllerSettings,
+    stop: threading.Event,
+    ready=None,
+    controller: Controller | None = None,
+) -> int:
+    """Run the controller (built from `settings` when None) until `stop` is set. Returns an
+    exit code."""
+    if controller is None:
+        controller = build_controller(settings)
     n = controller.robot.n
     # Other threads (Zenoh callbacks, the recorder's writer) hold the GIL for at most this
     # long before the loop thread can take it back (CPython's default is 5 ms).
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-    if settings.realtime:
-        # Before the session opens, so that Zenoh's receive threads inherit the priority too:
-        # a state message stuck behind web-side work would look like a lost drive.
-        try_realtime_priority()
-    with open_session(
-        settings.zenoh_mode, settings.zenoh_listen, settings.zenoh_connect, settings.zenoh_config
-    ) as session:
+    with join_bus(settings, realtime=settings.realtime) as session:
         bus = JointBus(session, settings.robot_id, n)
         loop = ControlLoop(
             controller,
             bus,
             status_every=max(1, round(settings.rate_hz / settings.status_rate_hz)),
         )
-        endpoint = ControllerEndpoint(session, settings.robot_id, loop, n)
+        endpoint = ControllerEndpoint(
+            session, settings.robot_id, loop, n, build_checker=checker_builder(settings)
+        )
         loop.add_status_sink(endpoint)
 
-        def on_state(state) -> None:  # zenoh thread: hand over only
-            loop.submit_measured(np.asarray(state.position), state.seq, state.flags)
+        def on_state(state, source) -> None:  # zenoh thread: validate, hand over only
+            loop.submit_measured(
+                state.position, state.seq, state.flags, velocity=state.velocity, source=source
+            )
 
-        bus.on_state(on_state)
-        bus.watch_alive("drive", loop.submit_drive_alive)
+        def on_drive_alive(alive: bool) -> None:  # zenoh thread: hand over only
+            log.info("the drive's liveliness token %s", "appeared" if alive else "vanished")
+            loop.submit_drive_alive(alive)
+
+        bus.on_state(on_state, with_source=True)
+        bus.watch_alive("drive", on_drive_alive)
         bus.declare_alive("server")
         recorder = start_recorder(settings, controller) if settings.record else None
         if recorder is not None:
             loop.add_tick_hook(recorder.on_tick)
+            loop.add_transition_sink(recorder.on_transition)
+        loop.note(TransitionKind.CONTROLLER_START, start_reason(settings))
+        if settings.environment is not None:
+            log.info("environment %s: clearance constraint on", settings.environment)
+        log.debug("froze %d start-up objects", freeze_startup_heap())
         loop.start()
         log.info(
             "controller running at %.0f Hz, robot id %r, zenoh %s listen=%s connect=%s",
@@ -117,17 +229,11 @@ def serve_controller(settings: ControllerSettings, stop: threading.Event, ready=
 
 
 def run(args: argparse.Namespace) -> int:
-    settings = settings_from_args(ControllerSettings, args)
-    logging.basicConfig(
-        level=settings.log_level,
-        format="%(asctime)s controller %(levelname)s %(name)s: %(message)s",
+    """`cram-teleop controller`: 0 after a clean stop, 2 for bad settings (a bad environment
+    or a start in collision included), 1 when the session cannot be opened."""
+    return run_process(
+        "controller",
+        lambda: prepare(settings_from_args(ControllerSettings, args)),
+        lambda p, stop: serve_controller(p.settings, stop, controller=p.controller),
+        log_level=lambda p: p.settings.log_level,
     )
-    stop = threading.Event()
-    restore = stop_on_signals(stop)
-    started = time.monotonic()
-    try:
-        code = serve_controller(settings, stop)
-    finally:
-        restore()
-    log.info("controller stopped after %.1f s", time.monotonic() - started)
-    return code

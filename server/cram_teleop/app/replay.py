@@ -36,7 +36,7 @@ class ReplayReport:
         max_lambda_diff: largest |λ - recorded λ| [m²].
         worst_tick: tick of the largest position difference (None if all 0).
         flag_mismatches: ticks whose enabled / stop flags differ.
-        code_mismatches: ticks whose status code differs.
+        code_mismatches: ticks whose status code differs (of those with a recorded status).
         bit_exact: every command's position and velocity has the same bits as recorded.
         missing_ticks: tick numbers absent from the file (dropped by the recorder); replay
             stops at the first, since the controller's state after it is unknown.
@@ -103,6 +103,7 @@ def replay_recording(recording: Recording) -> ReplayReport:
         config,
         np.asarray(session["q_initial"], dtype=float),
         enable_on_connect=bool(session["enable_on_connect"]),
+        stopped=bool(session.get("start_stopped", False)),  # absent before it was recorded
     )
     later_configs = {c["tick"]: c for c in recording.configs[1:]}
     missing = recording.missing_ticks()
@@ -134,12 +135,11 @@ def replay_recording(recording: Recording) -> ReplayReport:
             rec.command["stop_latched"],
         ):
             flags += 1
-        st = rec.status
-        if st["code"] != status.code.value:
-            codes += 1
-        lam = st.get("lambda")
-        if lam is not None:
-            dl = max(dl, abs(status.lam - lam))
+        st = rec.status  # None on the ticks a version-3 file wrote no status for
+        if st is not None:
+            codes += st["code"] != status.code.value
+            if (lam := st.get("lambda")) is not None:
+                dl = max(dl, abs(status.lam - lam))
         if rec.tick in later_configs:
             changes += 1
             if controller.config.to_json() != later_configs[rec.tick]["config"]:

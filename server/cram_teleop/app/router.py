@@ -17,7 +17,7 @@ turns it on, as for every cram-teleop process. `--check` validates everything it
 binding a port (endpoints, the TLS files and that each certificate matches its key, and the
 access-control rules, which zenoh itself checks) and exits: 0 when valid, 2 when not.
 
-Runs until SIGINT/SIGTERM. Wiring and lifetime only.
+Runs until SIGINT/SIGTERM, in the process harness (`app.harness`). Wiring and lifetime only.
 """
 
 from __future__ import annotations
@@ -26,14 +26,13 @@ import argparse
 import json
 import logging
 import ssl
-import sys
 import threading
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from cram_teleop.app.harness import run_process
 from cram_teleop.app.settings import DEFAULT_ENDPOINT
-from cram_teleop.app.signals import stop_on_signals
-from cram_teleop.errors import CramError, InvalidInput
+from cram_teleop.errors import InvalidInput
 
 __all__ = ["RouterPlan", "add_arguments", "plan_router", "run"]
 
@@ -283,29 +282,24 @@ def serve_router(plan: RouterPlan, stop: threading.Event, ready=None) -> int:
 
 def run(args: argparse.Namespace) -> int:
     """`cram-teleop router`: 0 on a clean stop or a valid `--check`, 2 for a bad config."""
-    logging.basicConfig(
-        level=args.log_level, format="%(asctime)s router %(levelname)s %(name)s: %(message)s"
-    )
-    try:
+
+    def load() -> RouterPlan:
         plan = plan_router(args.listen, args.zenoh_config)
         if args.check:
             check_with_zenoh(plan)
-    except CramError as exc:
-        print(f"cram-teleop router: {exc}", file=sys.stderr)
-        return 2
-    if args.check:
-        print(f"cram-teleop router: configuration OK: {plan.describe()}", flush=True)
-        return 0
-    import zenoh
+        return plan
 
-    zenoh.init_log_from_env_or("warn")  # RUST_LOG=info shows connections and ACL decisions
-    stop = threading.Event()
-    restore = stop_on_signals(stop)
-    try:
+    def body(plan: RouterPlan, stop: threading.Event) -> int:
+        if args.check:
+            print(f"cram-teleop router: configuration OK: {plan.describe()}", flush=True)
+            return 0
+        import zenoh
+
+        zenoh.init_log_from_env_or("warn")  # RUST_LOG=info shows connections and ACL decisions
         return serve_router(
             plan,
             stop,
             ready=lambda zid: print(f"zenoh router {zid}: {plan.describe()}", flush=True),
         )
-    finally:
-        restore()
+
+    return run_process("cram-teleop router", load, body, log_level=lambda _: args.log_level)

@@ -3,8 +3,11 @@
 Start in order, stop in reverse:
 
 1. the controller process (own process: its 500 Hz loop must not share the GIL with the web
-   side), supervised and restarted if it crashes;
-2. optionally the simulated drive (`--with-drive-sim`, what `make run` uses);
+   side), supervised and restarted if it crashes (with `--restarted`: stopped until an
+   explicit enable), with the environment of `--environment` (checked here first: a bad
+   file or a start in collision exits with 2 before anything starts);
+2. optionally the simulated drive (`--with-drive-sim`, what `make run` uses), of the same
+   robot (`--urdf`, `--ee-frame`) and start pose as the controller;
 3. this process's Zenoh session and the controller client;
 4. the viser scene (unless `--headless`);
 5. the FastAPI app under uvicorn, in the main thread, until SIGINT/SIGTERM.
@@ -19,31 +22,20 @@ import threading
 import time
 from pathlib import Path
 
-from cram_teleop.app.settings import ServeSettings, add_serve_arguments, settings_from_args
+from cram_teleop.app.flags import add_serve_arguments
+from cram_teleop.app.harness import freeze_startup_heap
+from cram_teleop.app.settings import (
+    ControllerSettings,
+    ServeSettings,
+    controller_values,
+    settings_from_args,
+)
 from cram_teleop.app.supervisor import Supervised, child_env, cram_command
 from cram_teleop.errors import CramError
 
 log = logging.getLogger("cram_teleop.serve")
 
 WEB_ASSETS = Path(__file__).resolve().parents[3] / "web_assets"
-
-_CONTROLLER_FIELDS = (
-    "robot_id",
-    "zenoh_mode",
-    "zenoh_listen",
-    "zenoh_connect",
-    "zenoh_config",
-    "rate_hz",
-    "status_rate_hz",
-    "realtime",
-    "enable_on_connect",
-    "urdf",
-    "ee_frame",
-    "initial_q",
-    "record",
-    "data_dir",
-    "log_level",
-)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -77,8 +69,16 @@ def web_endpoints(settings: ServeSettings) -> tuple[list[str], list[str]]:
 
 def start_children(settings: ServeSettings) -> list[Supervised]:
     """Start the controller (and drive simulator) processes."""
-    values = {k: getattr(settings, k) for k in _CONTROLLER_FIELDS}
-    children = [Supervised("controller", cram_command("controller"), child_env(values))]
+    values = controller_values(settings)
+    # A restarted controller starts with the stop latched: whoever was connected, nothing
+    # moves again without an explicit enable (docs/safety.md).
+    controller = Supervised(
+        "controller",
+        cram_command("controller"),
+        child_env(values),
+        restart_args=["--restarted"],
+    )
+    children = [controller]
     if settings.with_drive_sim:
         _, connect = web_endpoints(settings)
         drive_values = {
@@ -88,10 +88,14 @@ def start_children(settings: ServeSettings) -> list[Supervised]:
             "zenoh_connect": connect,
             "zenoh_config": settings.zenoh_config,
             "initial_q": settings.initial_q,
+            "urdf": settings.urdf,  # the same robot as the controller's (None: CRAM)
+            "ee_frame": settings.ee_frame,
             "log_level": settings.log_level,
+            "realtime": settings.realtime,  # --no-realtime: neither child asks for SCHED_FIFO
         }
         env = child_env(drive_values)
-        for name in _CONTROLLER_FIELDS:  # the drive has its own settings; do not leak ours
+        # the drive has its own settings; do not leak the controller's
+        for name in ControllerSettings.model_fields:
             if name not in drive_values:
                 env.pop(f"CRAM_{name.upper()}", None)
         children.append(Supervised("drive-sim", cram_command("drive-sim"), env))
@@ -103,6 +107,11 @@ def start_children(settings: ServeSettings) -> list[Supervised]:
 def run(args: argparse.Namespace) -> int:
     try:
         settings = settings_from_args(ServeSettings, args)
+        if settings.environment is not None:
+            # checked here too: a controller child exiting with 2 would only be restarted
+            from cram_teleop.app.controller_proc import build_controller
+
+            build_controller(settings)
     except CramError as exc:
         print(f"cram-teleop serve: {exc}")
         return 2
@@ -118,9 +127,11 @@ def serve(settings: ServeSettings, token: str, ready: threading.Event | None = N
     import uvicorn
 
     from cram_teleop.adapters.api import create_app
+    from cram_teleop.adapters.api.http_server import uvicorn_config
     from cram_teleop.adapters.bus import open_session
     from cram_teleop.adapters.ctrl_bus import ControllerClient
     from cram_teleop.control.lease import ControlLease
+    from cram_teleop.core.environment import LoadedEnvironment, load_environment
     from cram_teleop.core.robot import load_robot
 
     robot = load_robot(settings.urdf, settings.ee_frame) if settings.urdf else load_robot()
@@ -132,6 +143,9 @@ def serve(settings: ServeSettings, token: str, ready: threading.Event | None = N
         listen, connect = web_endpoints(settings)
         session = open_session(settings.zenoh_mode, listen, connect, settings.zenoh_config)
         client = ControllerClient(session, settings.robot_id)
+        if settings.environment is not None:  # checked in `run`: the in-force copy
+            environment = load_environment(settings.environment)
+            client.set_environment(LoadedEnvironment(environment, settings.environment.name))
         lease = ControlLease(settings.lease_timeout_s)
         viser_url = None
         if not settings.headless:
@@ -157,10 +171,9 @@ def serve(settings: ServeSettings, token: str, ready: threading.Event | None = N
             web_assets=web_assets_dir(),
             host=settings.host,
             api_port=settings.api_port,
+            urdf_path=settings.urdf,
         )
-        config = uvicorn.Config(
-            app, host=settings.host, port=settings.api_port, log_level="warning"
-        )
+        config = uvicorn_config(app, settings.host, settings.api_port, log_level="warning")
         server = uvicorn.Server(config)
         console = f"http://{settings.host}:{settings.api_port}/?token={token}"
         print(f"CRAM Teleop console: {console}", flush=True)
@@ -169,6 +182,7 @@ def serve(settings: ServeSettings, token: str, ready: threading.Event | None = N
         print(f"API docs:            http://{settings.host}:{settings.api_port}/docs", flush=True)
         if ready is not None:
             threading.Thread(target=_signal_ready, args=(server, ready), daemon=True).start()
+        freeze_startup_heap()  # a full collection would hold the status stream (harness doc)
         try:
             server.run()
         except KeyboardInterrupt:  # Ctrl-C: uvicorn has shut down (asyncio re-raises it)

@@ -32,7 +32,7 @@ from contextvars import ContextVar
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal, NamedTuple, TypeVar
 
-from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic import BeforeValidator, Field, ValidationError, field_validator, model_validator
 from pydantic_settings import (
     BaseSettings,
     InitSettingsSource,
@@ -41,18 +41,26 @@ from pydantic_settings import (
     SettingsConfigDict,
 )
 
+from cram_teleop.control.config import (
+    EE_ANGULAR_SPEED_CAP,
+    EE_SPEED_CAP,
+    RATE_MAX_HZ,
+    RATE_MIN_HZ,
+)
+from cram_teleop.control.tunables import RATE
 from cram_teleop.errors import InvalidInput
 
 __all__ = [
-    "CRAM_STRAIGHT_Q",
     "DEFAULT_ENDPOINT",
     "CramSettings",
     "DriveSimSettings",
     "Endpoints",
     "ZenohSettings",
     "add_zenoh_arguments",
+    "controller_values",
     "default_endpoints",
     "load_settings",
+    "named_poses",
     "settings_from_args",
 ]
 
@@ -62,8 +70,38 @@ Mode = Literal["peer", "client"]
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 """Where the server listens in peer mode, and where the router is expected in client mode."""
 
-CRAM_STRAIGHT_Q = (0.65,) + (0.0,) * 11
-"""CRAM's straight pose [m, rad x 11]: joint 1 (prismatic) at 0.65 m, the rest at 0."""
+_LEGACY_POSES = {"CRAM_STRAIGHT_Q": "straight", "CRAM_HOME_Q": "home"}
+
+
+def named_poses() -> dict[str, tuple[float, ...]]:
+    """Names `--initial-q` accepts instead of numbers -> joint positions [m, rad x 11]: CRAM's
+    named configurations (`robot_description/cram/configurations.toml`), such as "home"
+    (the default start: bent, well-conditioned) and "straight" (the paper's singular start
+    0.65, 0, ..., 0)."""
+    from cram_teleop.core.configurations import cram_configurations
+
+    configurations = cram_configurations()
+    return {name: configurations.q(name) for name in configurations.names()}
+
+
+def __getattr__(name: str) -> Any:
+    """`CRAM_STRAIGHT_Q`, `CRAM_HOME_Q` and `NAMED_POSES` (the names of the poses before they
+    moved into the robot description), read from it when first used: nothing is read at
+    import time. New code calls `named_poses()`."""
+    if name in _LEGACY_POSES:
+        return named_poses()[_LEGACY_POSES[name]]
+    if name == "NAMED_POSES":
+        return named_poses()
+    if name in ("add_controller_arguments", "add_serve_arguments"):  # moved to app.flags
+        from cram_teleop.app import flags
+
+        return getattr(flags, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _home_q() -> list[float]:
+    return list(named_poses()["home"])
+
 
 _ROBOT_ID = re.compile(r"[A-Za-z0-9_-]+")
 
@@ -137,6 +175,19 @@ def _split_list(value: Any) -> Any:
     return value
 
 
+def _split_pose(value: Any) -> Any:
+    """A joint list as `_split_list`, or a name of `named_poses()` ("home", "straight")."""
+    if isinstance(value, str):
+        poses = named_poses()
+        if value.strip().lower() in poses:
+            return list(poses[value.strip().lower()])
+    return _split_list(value)
+
+
+InitialQ = Annotated[list[float], NoDecode, BeforeValidator(_split_pose)]
+"""A start-up joint configuration setting: comma-separated values or a pose's name."""
+
+
 class ZenohSettings(CramSettings):
     """How a process joins the Zenoh bus.
 
@@ -204,16 +255,15 @@ class DriveSimSettings(ZenohSettings):
     lease_ms: int = Field(
         500, ge=50, description="Zenoh lease [ms]: how fast peers notice this drive is gone"
     )
-    initial_q: Annotated[list[float], NoDecode] = Field(
-        default_factory=lambda: list(CRAM_STRAIGHT_Q),
-        description="start-up joint positions [m or rad], comma-separated",
+    urdf: Path | None = Field(None, description="robot URDF to simulate (default: CRAM)")
+    ee_frame: str | None = Field(None, description="end-effector frame of --urdf")
+    initial_q: InitialQ = Field(
+        default_factory=_home_q,
+        description="start-up joint positions [m or rad], comma-separated, or a name: "
+        "home (default, well-conditioned) or straight (the paper's singular start)",
     )
+    realtime: bool = Field(True, description="ask for SCHED_FIFO (falls back with a warning)")
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO")
-
-    @field_validator("initial_q", mode="before")
-    @classmethod
-    def _split_q(cls, value: Any) -> Any:
-        return _split_list(value)
 
 
 # --- loading -------------------------------------------------------------------------------
@@ -336,28 +386,80 @@ class ControllerSettings(ZenohSettings):
 
     role: ClassVar[Role] = "server"
 
-    rate_hz: float = Field(500.0, ge=50.0, le=1000.0, description="control loop rate [Hz]")
+    rate_hz: float = Field(
+        RATE.default, ge=RATE_MIN_HZ, le=RATE_MAX_HZ, description="control loop rate [Hz]"
+    )
     status_rate_hz: float = Field(
         100.0, gt=0.0, le=1000.0, description="status publication rate [Hz]"
     )
     realtime: bool = Field(True, description="ask for SCHED_FIFO (falls back with a warning)")
     enable_on_connect: bool = Field(
-        True, description="enable when the drive is first seen (never after a loss)"
+        True,
+        description="enable when the drive is first seen (never after a loss, never after "
+        "a restart)",
+    )
+    restarted: bool = Field(
+        False,
+        description="this start replaces a controller that died (set by serve's supervisor "
+        "with --restarted): start with the stop latched",
+    )
+    ee_speed_cap: float = Field(
+        EE_SPEED_CAP,
+        gt=0.0,
+        allow_inf_nan=False,
+        description="hard cap of the end-effector speed [m/s]: PATCH /config cannot set "
+        "ee_speed_max above it (default 0.25, the reduced speed of ISO 10218)",
+    )
+    ee_angular_speed_cap: float = Field(
+        EE_ANGULAR_SPEED_CAP,
+        gt=0.0,
+        allow_inf_nan=False,
+        description="hard cap of the end-effector angular speed [rad/s] (default 1.0)",
     )
     urdf: Path | None = Field(None, description="robot URDF (default: CRAM)")
     ee_frame: str | None = Field(None, description="end-effector frame of --urdf")
-    initial_q: Annotated[list[float], NoDecode] = Field(
-        default_factory=lambda: list(CRAM_STRAIGHT_Q),
-        description="joint positions assumed until the drive reports [m or rad]",
+    environment: Path | None = Field(
+        None,
+        description="environment URDF (fixed obstacles in the base frame, docs/space.md); "
+        "None: no environment, no clearance constraint",
+    )
+    initial_q: InitialQ = Field(
+        default_factory=_home_q,
+        description="joint positions assumed until the drive reports [m or rad], or a name: "
+        "home (default) or straight (the paper's singular start)",
     )
     record: bool = Field(True, description="record every tick to an MCAP file in data_dir")
     data_dir: Path = Field(Path("data"), description="folder of the session recordings")
+    record_max_file_mib: float = Field(
+        100.0, gt=0.0, description="a recording goes on in a new file past this size [MiB]"
+    )
+    record_max_total_mib: float = Field(
+        1024.0,
+        gt=0.0,
+        description="the oldest recordings in data_dir are deleted beyond this total [MiB]",
+    )
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO")
 
-    @field_validator("initial_q", mode="before")
+    @field_validator("environment")
     @classmethod
-    def _split_initial_q(cls, value: Any) -> Any:
-        return _split_list(value)
+    def _absolute_environment(cls, value: Path | None) -> Path | None:
+        # absolute, so that a child process started elsewhere reads the same file
+        return None if value is None else value.expanduser().absolute()
+
+    @model_validator(mode="after")
+    def _recording_caps(self) -> ControllerSettings:
+        if self.record_max_file_mib > self.record_max_total_mib:
+            raise ValueError(
+                f"record_max_file_mib ({self.record_max_file_mib:g}) must not exceed "
+                f"record_max_total_mib ({self.record_max_total_mib:g})"
+            )
+        return self
+
+
+def controller_values(settings: ControllerSettings) -> dict[str, Any]:
+    """What a controller process is started with: every field of `ControllerSettings`, read
+    from the model (so a new controller setting reaches the process without a list to keep)."""
+    return {name: getattr(settings, name) for name in ControllerSettings.model_fields}
 
 
 class ServeSettings(ControllerSettings):
@@ -392,67 +494,3 @@ class ServeSettings(ControllerSettings):
                 "pass --token (or CRAM_TOKEN) explicitly"
             )
         return self
-
-
-def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
-    """Flags of the controller process (and of `serve`, which passes them on)."""
-    add_zenoh_arguments(parser)
-    sup = argparse.SUPPRESS
-    g = parser.add_argument_group("controller")
-    g.add_argument("--rate-hz", type=float, default=sup, help="control rate [Hz], 50..1000 (500)")
-    g.add_argument("--status-rate-hz", type=float, default=sup, help="status rate [Hz] (100)")
-    g.add_argument(
-        "--no-realtime",
-        dest="realtime",
-        action="store_false",
-        default=sup,
-        help="do not ask for SCHED_FIFO",
-    )
-    g.add_argument(
-        "--no-enable-on-connect",
-        dest="enable_on_connect",
-        action="store_false",
-        default=sup,
-        help="wait for an explicit enable even at start-up",
-    )
-    g.add_argument("--urdf", type=Path, default=sup, help="robot URDF (default: CRAM)")
-    g.add_argument("--ee-frame", default=sup, help="end-effector frame of --urdf")
-    g.add_argument("--initial-q", default=sup, help="joint positions until the drive reports")
-    g.add_argument(
-        "--no-record",
-        dest="record",
-        action="store_false",
-        default=sup,
-        help="do not record the session (default: one MCAP file per session in --data-dir)",
-    )
-    g.add_argument(
-        "--data-dir", type=Path, default=sup, help="folder of the session recordings (data)"
-    )
-    g.add_argument("--log-level", choices=["DEBUG", "INFO", "WARNING", "ERROR"], default=sup)
-
-
-def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
-    """Flags of `cram-teleop serve`."""
-    add_controller_arguments(parser)
-    sup = argparse.SUPPRESS
-    g = parser.add_argument_group("web")
-    g.add_argument("--host", default=sup, help="interface to bind (default 127.0.0.1)")
-    g.add_argument("--api-port", type=int, default=sup, help="API port (default 8000)")
-    g.add_argument("--viser-port", type=int, default=sup, help="viser scene port (default 8080)")
-    g.add_argument(
-        "--token", default=sup, help="API bearer token (default: CRAM_TOKEN or generated)"
-    )
-    g.add_argument("--headless", action="store_true", default=sup, help="no browser scene")
-    g.add_argument(
-        "--with-drive-sim",
-        action="store_true",
-        default=sup,
-        help="also start the simulated drive (what `make run` does)",
-    )
-    g.add_argument(
-        "--allowed-origin",
-        dest="allowed_origins",
-        action="append",
-        default=sup,
-        help="extra Origin allowed on WebSockets, repeatable",
-    )

@@ -45,6 +45,8 @@ class Supervised:
         argv: the command (e.g. `[sys.executable, "-m", "cram_teleop.cli", "controller"]`).
         env: its environment.
         max_restarts: give up after this many restarts within `window_s`.
+        restart_args: appended to `argv` when the child is restarted after it died (the
+            controller gets `--restarted`: it then starts with the stop latched).
     """
 
     def __init__(
@@ -55,11 +57,13 @@ class Supervised:
         *,
         max_restarts: int = 5,
         window_s: float = 60.0,
+        restart_args: Sequence[str] = (),
     ):
         self.name = name
         self.argv = list(argv)
         self.env = dict(env) if env is not None else None
         self.max_restarts = max_restarts
+        self.restart_args = list(restart_args)
         self.window_s = window_s
         self.proc: subprocess.Popen | None = None
         self.restarts = 0
@@ -74,10 +78,12 @@ class Supervised:
         )
         self._thread.start()
 
-    def _spawn(self) -> None:
+    def _spawn(self, restart: bool = False) -> None:
         self._starts.append(time.monotonic())
-        self.proc = subprocess.Popen(self.argv, env=self.env, preexec_fn=_child_setup)
-        log.info("started %s (pid %d)", self.name, self.proc.pid)
+        argv = self.argv + self.restart_args if restart else self.argv
+        self.proc = subprocess.Popen(argv, env=self.env, preexec_fn=_child_setup)
+        what = "restarted" if restart else "started"
+        log.info("%s %s (pid %d)", what, self.name, self.proc.pid)
 
     def _watch(self) -> None:
         while not self._stopping.is_set():
@@ -95,11 +101,11 @@ class Supervised:
             if len(recent) > self.max_restarts:
                 log.error("%s exited (code %s) too often; not restarting", self.name, code)
                 return
-            log.warning("%s exited with code %s; restarting", self.name, code)
+            log.warning("%s exited with code %s; restarting it", self.name, code)
             time.sleep(min(2.0, 0.2 * len(recent)))
             if not self._stopping.is_set():
                 self.restarts += 1
-                self._spawn()
+                self._spawn(restart=True)
 
     @property
     def alive(self) -> bool:

@@ -8,191 +8,70 @@ Safety rules applied every tick (docs/safety.md):
 * a stop latches; commands then hold the measured position with zero velocity and the stop
   flag set, until an explicit enable; enabling re-syncs to the measured position, clears the
   target, and starts no motion;
-* a drive whose state stream goes stale (or whose liveliness token vanishes) is lost: the same
-  hold, and no motion until re-enabled after it is back;
+* a drive whose state stream goes stale (or whose liveliness token vanishes and no state
+  follows) is lost: the same hold, and no motion until re-enabled after it is back;
+* a controller started with `stopped=True` (a restart) holds with the stop latched until an
+  explicit enable, and never enables on connect;
+* a drive state that is not finite, out of range, out of sequence or from a second source is
+  never used: it latches DRIVE_FAULT (the same hold), counted in the status, until an
+  explicit enable once the bad states have stopped (`cram_teleop.control.drive_guard`);
 * jogs are hold-to-run: without refresh they expire and the arm decelerates within its
   acceleration limits;
 * every command is inside the (margin-shrunk) joint limits, within the velocity and
   acceleration limits from the previous command, and the end effector moves no faster than
   the configured speed limits.
+
+A target is approached without overshoot and counts as reached only when settled; one that
+cannot be reached (the error stops decreasing) is given up and the command comes to rest.
+The status separates what the arm is doing (`Activity`) from what holds (`Condition`s);
+`StatusCode` is the single most important of both. The status type, its JSON form and that
+choice (`classify`) live in `cram_teleop.control.status`, the tick's other values in
+`cram_teleop.control.messages`; both are re-exported here.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
-from enum import Enum
 
 import numpy as np
 
 from cram_teleop.control.config import ControllerConfig
+from cram_teleop.control.drive_guard import (
+    RESTART_SILENCE_FACTOR,
+    DriveFaultKind,
+    seq_ahead,
+    state_bounds,
+    state_fault,
+)
+from cram_teleop.control.messages import Command, Event, EventKind, MeasuredState, TickInputs
+from cram_teleop.control.motion import integrate_twist, limit_ee_speed
+from cram_teleop.control.rate import OWN_STALL_PERIODS
+from cram_teleop.control.space import SpaceGuard
+from cram_teleop.control.status import Activity, Condition, Mode, Status, StatusCode, classify
+from cram_teleop.control.tick_state import STALL_PROGRESS as STALL_PROGRESS  # re-exported
+from cram_teleop.control.tick_state import TickState, track_activity
 from cram_teleop.core import measures
-from cram_teleop.core.ik import DampingMeasure, block_index, ik_step
-from cram_teleop.core.inputs import JointJog, PoseTarget, TwistJog
+from cram_teleop.core.clearance import Clearance
+from cram_teleop.core.collision import CollisionChecker
+from cram_teleop.core.ik import DampingMeasure, NullSpace, StepPlan, block_index
 from cram_teleop.core.limits import step_bounds
 from cram_teleop.core.robot import Robot
-from cram_teleop.core.transforms import matrix_to_wxyz
+from cram_teleop.core.transforms import interpolate_pose, matrix_to_wxyz, pose_error
+from cram_teleop.errors import InvalidInput
 
 INVALID_INPUT_HOLD_S = 0.25  # how long INVALID_INPUT stays the status after a rejection
 DRIVE_SETTLE_S = 0.3  # a first connection enables after this long of steady state messages
+DRIVE_DELETE_GRACE_S = 0.02
+"""After a liveliness DELETE of the drive's key, a state must arrive within this long [s]
+(10 periods of a 500 Hz drive), else the drive is lost. Zenoh sends a DELETE for the key when
+one of several declarations of it goes (a route through a relaying peer, the twin token of a
+restarted drive), while the drive itself lives on: the DELETE alone proves nothing."""
 AT_LIMIT_EPS = 1e-6  # [m or rad] closer than this to a limit counts as at it
-
-
-class StatusCode(str, Enum):
-    """One code per tick, in priority order (the first that applies is reported)."""
-
-    ESTOP = "ESTOP"
-    DRIVE_LOST = "DRIVE_LOST"
-    INVALID_INPUT = "INVALID_INPUT"
-    HALTED_STALE_INPUT = "HALTED_STALE_INPUT"
-    JOINT_LIMIT = "JOINT_LIMIT"
-    NEAR_SINGULAR = "NEAR_SINGULAR"
-    TRACKING = "TRACKING"
-    CONVERGED = "CONVERGED"
-    IDLE = "IDLE"
-
-
-class Mode(str, Enum):
-    """What is driving the arm."""
-
-    HOLD = "HOLD"  # enabled, nothing to do
-    TARGET = "TARGET"  # tracking an absolute pose target
-    TWIST_JOG = "TWIST_JOG"
-    JOINT_JOG = "JOINT_JOG"
-    STOPPED = "STOPPED"  # stop latched
-    DRIVE_LOST = "DRIVE_LOST"
-
-
-@dataclass(frozen=True)
-class MeasuredState:
-    """The drive's newest state as seen by the controller.
-
-    Attributes:
-        position: (n,) [m, rad].
-        seq: the drive's message sequence number.
-        received_at: controller clock at reception [s].
-        flags: the drive's flags word.
-    """
-
-    position: np.ndarray
-    seq: int
-    received_at: float
-    flags: int = 0
-
-
-class EventKind(str, Enum):
-    STOP = "stop"
-    ENABLE = "enable"
-    CONFIG = "config"
-    REJECTED = "rejected"  # an input that failed validation upstream (reason attached)
-
-
-@dataclass(frozen=True)
-class Event:
-    """A discrete request: stop, enable, a config patch, or a rejection notice."""
-
-    kind: EventKind
-    config: dict | None = None
-    reason: str = ""
-    source: str = ""
-
-
-@dataclass
-class TickInputs:
-    """What the loop read from its mailboxes for this tick (None: nothing new)."""
-
-    target: tuple[PoseTarget, float, str] | None = None  # (target, received_at, source)
-    twist: tuple[TwistJog, float, str] | None = None
-    joint_jog: tuple[JointJog, float, str] | None = None
-    measured: MeasuredState | None = None
-    drive_alive: bool | None = None
-    events: Sequence[Event] = ()
-
-
-@dataclass(frozen=True)
-class Command:
-    """A motor command: position (n,) [m, rad], velocity (n,) [m/s, rad/s], flags."""
-
-    position: np.ndarray
-    velocity: np.ndarray
-    enabled: bool
-    stop_latched: bool
-
-
-@dataclass(frozen=True)
-class Status:
-    """What the controller reports each tick (JSON via `to_json`)."""
-
-    tick: int
-    time: float
-    code: StatusCode
-    mode: Mode
-    source: str
-    q_command: np.ndarray
-    q_measured: np.ndarray | None
-    ee_position: np.ndarray
-    ee_wxyz: np.ndarray
-    target: PoseTarget | None
-    measures: measures.Measures | None  # None on ticks without detail
-    lam: float
-    error_position: float
-    error_rotation: float
-    drive_connected: bool
-    enabled: bool
-    stop_latched: bool
-    rejected: int
-    last_rejection: str
-    config_version: int
-
-    def to_json(self) -> dict:
-        m = self.measures
-        return {
-            "tick": self.tick,
-            "time": self.time,
-            "code": self.code.value,
-            "mode": self.mode.value,
-            "source": self.source,
-            "q_command": self.q_command.tolist(),
-            "q_measured": None if self.q_measured is None else self.q_measured.tolist(),
-            "ee": {"position": self.ee_position.tolist(), "wxyz": self.ee_wxyz.tolist()},
-            "target": None if self.target is None else self.target.to_json(),
-            "measures": None if m is None else {k: float(v) for k, v in m._asdict().items()},
-            "lambda": self.lam,
-            "error_position": self.error_position,
-            "error_rotation": self.error_rotation,
-            "drive_connected": self.drive_connected,
-            "enabled": self.enabled,
-            "stop_latched": self.stop_latched,
-            "rejected": self.rejected,
-            "last_rejection": self.last_rejection,
-            "config_version": self.config_version,
-        }
-
-
-@dataclass
-class _State:
-    q: np.ndarray  # commanded configuration
-    dq_prev: np.ndarray
-    target: PoseTarget | None = None
-    source: str = ""
-    twist: tuple[TwistJog, float] | None = None
-    joint_jog: tuple[JointJog, float] | None = None
-    stale_halt: bool = False
-    stop_latched: bool = False
-    drive_lost_latched: bool = True  # until the drive is first seen
-    ever_connected: bool = False
-    measured: MeasuredState | None = None
-    last_seq: int | None = None
-    last_seq_change: float = -math.inf
-    fresh_since: float | None = None
-    dead_at: float = -math.inf  # when the drive's liveliness token last vanished
-    rejected: int = 0
-    last_rejection: str = ""
-    rejected_at: float = -math.inf
-    tick: int = 0
-    config_version: int = 0
-    mode: Mode = Mode.HOLD
+APPROACH_BRAKE_FRACTION = 0.8
+"""Share of the slowest joint's braking rate min(a_max / v_max) [1/s] used as the approach
+gain: a task step of at most gain x dt x the remaining error can always be stopped in time."""
+DRIVE_FAULT_QUIET_S = 0.3  # an enable clears DRIVE_FAULT once no bad state came for this long
 
 
 class Controller:
@@ -204,6 +83,14 @@ class Controller:
         q_initial: configuration to assume until the drive reports (n,).
         enable_on_connect: enable automatically when the drive is first seen (not after a
             loss: that always needs an explicit enable).
+        stopped: start with the stop latched (a restarted controller): nothing moves until
+            an explicit enable, and `enable_on_connect` does not apply.
+        checker: the pairs of the robot and an environment, or None (no environment): the
+            clearance is then computed every tick and every step is constrained by the
+            velocity damper and guarded (`control.space`).
+
+    Raises:
+        StartInCollision: `q_initial`'s clearance is at or below the security distance.
     """
 
     def __init__(
@@ -213,14 +100,24 @@ class Controller:
         q_initial: np.ndarray,
         *,
         enable_on_connect: bool = True,
+        stopped: bool = False,
+        checker: CollisionChecker | None = None,
     ) -> None:
         self.robot = robot.copy()
         self._detail = True
-        self.enable_on_connect = enable_on_connect
+        self.enable_on_connect = enable_on_connect and not stopped
+        self.started_stopped = stopped
         q0 = self.robot.check_q(q_initial, "q_initial")
         self._apply_config(config)
         q0 = np.clip(q0, self._limits.q_min, self._limits.q_max)
-        self._s = _State(q=q0, dq_prev=np.zeros_like(q0))
+        self._s = TickState(q=q0, dq_prev=np.zeros_like(q0), stop_latched=stopped)
+        self._space = None
+        if checker is not None:
+            self._space = SpaceGuard.start(checker, q0, self._config.security_distance_m)
+        lim = self.robot.limits
+        self._state_min, self._state_max = state_bounds(
+            lim.q_min, lim.q_max, self.robot.is_revolute
+        )
 
     # --- configuration -----------------------------------------------------------------
 
@@ -229,11 +126,17 @@ class Controller:
         return self._config
 
     def _apply_config(self, config: ControllerConfig) -> None:
-        self._config = config
-        self._limits = config.joint_limits(self.robot)
-        self._params = config.tick_params()
-        self._W = config.ik.W
-        self._block_index = block_index(self.robot.is_revolute, config.ik.rows, config.ik.cols)
+        # Build everything first, then commit: a configuration is in force whole or not at all.
+        limits = config.joint_limits(self.robot)
+        params = config.tick_params()
+        plan = StepPlan(self.robot, params, limits)
+        plan_polish = plan.with_params(params.with_changes(null_space=NullSpace.NONE))
+        rate = np.asarray(config.a_max, dtype=float) / np.asarray(config.v_max, dtype=float)
+        approach = min(1.0, APPROACH_BRAKE_FRACTION * float(rate.min()) * config.dt)
+        index = block_index(self.robot.is_revolute, config.ik.rows, config.ik.cols)
+        self._config, self._limits, self._params = config, limits, params
+        self._plan, self._plan_polish, self._approach_fraction = plan, plan_polish, approach
+        self._W, self._block_index = config.ik.W, index
 
     # --- the tick -----------------------------------------------------------------------
 
@@ -250,8 +153,7 @@ class Controller:
         self._handle_events(now, inputs.events)
         self._handle_motion_inputs(inputs)
 
-        holding = s.stop_latched or s.drive_lost_latched
-        if holding:
+        if self._holding():
             cmd, status = self._hold(now)
         else:
             cmd, status = self._move(now)
@@ -260,16 +162,23 @@ class Controller:
     def _handle_drive(self, now: float, inputs: TickInputs) -> None:
         s = self._s
         if inputs.drive_alive is not None:
-            # A vanished token makes the drive lost at once. Tokens are keyed by role, so a
-            # restarted drive's token and the old one's removal can arrive in either order:
-            # state messages received after the removal prove a live drive again.
+            # A DELETE of the role key makes the drive lost unless a state follows within
+            # DRIVE_DELETE_GRACE_S (see there): zenoh also sends one when a twin declaration
+            # goes, and a restarted drive's token and the old one's removal can come in
+            # either order.
             s.dead_at = -math.inf if inputs.drive_alive else now
-        m = inputs.measured
+        if s.last_tick_at is not None:
+            stall = now - s.last_tick_at - OWN_STALL_PERIODS * self._config.dt
+            if stall > 0:
+                s.own_stall_s += stall
+        s.last_tick_at = now
+        m = self._screen_drive_state(now, inputs)
         if m is not None:
             s.measured = m
             if m.seq != s.last_seq:
                 s.last_seq = m.seq
                 s.last_seq_change = m.received_at
+                s.own_stall_s = 0.0
         fresh = self.drive_fresh(now)
         if not fresh:
             s.fresh_since = None
@@ -289,14 +198,61 @@ class Controller:
             if self.enable_on_connect:
                 s.drive_lost_latched = False
 
-    def drive_fresh(self, now: float) -> bool:
-        """New state messages within the drive timeout, and none of them older than the last
-        liveliness loss."""
+    def _screen_drive_state(self, now: float, inputs: TickInputs) -> MeasuredState | None:
+        """The validation step: latch DRIVE_FAULT on a state rejected at the boundary, and
+        check the newest state again (finite, in range, seq not going back) before it is
+        used. Returns it, or None when there is none or it is bad."""
         s = self._s
-        return (
-            s.last_seq_change > s.dead_at
-            and (now - s.last_seq_change) <= self._config.drive_timeout_s
-        )
+        report = inputs.drive_fault
+        if report is not None:
+            s.boundary_faults = dict(report.counts)
+            self._latch_drive_fault(now, report.reason)
+        m = inputs.measured
+        if m is None:
+            return None
+        bad = state_fault(m.position, None, self._state_min, self._state_max)
+        if (
+            bad is None
+            and s.last_seq is not None
+            and m.seq != s.last_seq
+            and not seq_ahead(m.seq, s.last_seq)
+            and m.received_at - s.last_seq_change
+            < RESTART_SILENCE_FACTOR * self._config.drive_timeout_s
+        ):
+            bad = (DriveFaultKind.SEQUENCE, f"state seq went from {s.last_seq} to {m.seq}")
+        if bad is None:
+            return m
+        kind, reason = bad
+        s.own_faults[kind.value] = s.own_faults.get(kind.value, 0) + 1
+        self._latch_drive_fault(now, reason)
+        return None
+
+    def _latch_drive_fault(self, now: float, reason: str) -> None:
+        s = self._s
+        if not s.drive_fault:
+            self._clear_motion()
+        s.drive_fault = reason
+        s.drive_fault_at = now
+
+    def _holding(self) -> bool:
+        s = self._s
+        return s.stop_latched or s.drive_lost_latched or bool(s.drive_fault)
+
+    def drive_fresh(self, now: float) -> bool:
+        """New state messages within the drive timeout, and, after a liveliness DELETE, a
+        new one within `DRIVE_DELETE_GRACE_S` of it.
+
+        The timeout counts the controller's own running time only: when the controller
+        itself was not scheduled (ticks more than `OWN_STALL_PERIODS` apart), the states the
+        drive sent meanwhile are still on their way in, and that stall is not the drive's
+        silence. The ten-minute load bench (`bench/bench_drive_lost.py`) lost the drive
+        twice this way, each time with the controller's ticks 10-40 ms apart and a state
+        already in flight.
+        """
+        s = self._s
+        if now - s.last_seq_change - s.own_stall_s > self._config.drive_timeout_s:
+            return False
+        return s.last_seq_change > s.dead_at or now - s.dead_at <= DRIVE_DELETE_GRACE_S
 
     def _handle_events(self, now: float, events: Sequence[Event]) -> None:
         s = self._s
@@ -305,23 +261,25 @@ class Controller:
                 s.stop_latched = True
                 self._clear_motion()
             elif ev.kind is EventKind.ENABLE:
-                if not (s.stop_latched or s.drive_lost_latched):
+                if not self._holding():
                     continue  # already enabled: nothing to do (and no re-sync mid-motion)
-                if self.drive_fresh(now):
+                if not self.drive_fresh(now):
+                    self._reject(now, "enable refused: the drive is not connected")
+                elif now - s.drive_fault_at < DRIVE_FAULT_QUIET_S:
+                    self._reject(now, f"enable refused: bad drive states go on ({s.drive_fault})")
+                else:
                     s.stop_latched = False
                     s.drive_lost_latched = False
+                    s.drive_fault = ""
                     s.ever_connected = True
                     self._sync_to_measured()
                     self._clear_motion()
-                else:
-                    self._reject(now, "enable refused: the drive is not connected")
             elif ev.kind is EventKind.CONFIG:
                 try:
-                    new = self._config.patched(ev.config or {})
-                except ValueError as exc:
+                    self._apply_config(self._config.patched(ev.config or {}))
+                except Exception as exc:  # a configuration never fails a tick: refuse it
                     self._reject(now, f"config: {exc}")
                 else:
-                    self._apply_config(new)
                     s.config_version += 1
             elif ev.kind is EventKind.REJECTED:
                 self._reject(now, ev.reason)
@@ -338,13 +296,14 @@ class Controller:
 
     def _handle_motion_inputs(self, inputs: TickInputs) -> None:
         s = self._s
-        if s.stop_latched or s.drive_lost_latched:
+        if self._holding():
             return  # inputs arriving while stopped are dropped, never replayed later
         if inputs.target is not None:
             target, _, source = inputs.target
             s.target, s.source = target, source
             s.twist = s.joint_jog = None
             s.stale_halt = False
+            self._reset_progress()
         if inputs.twist is not None:
             jog, at, source = inputs.twist
             s.twist, s.source = (jog, at), source
@@ -363,11 +322,20 @@ class Controller:
         s.joint_jog = None
         s.stale_halt = False
         s.dq_prev = np.zeros_like(s.q)
+        self._reset_progress()
+
+    def _reset_progress(self) -> None:
+        s = self._s
+        s.polish = s.stalled = s.blocked = False
+        s.settled_since = None
+        s.best_error, s.best_at = math.inf, -math.inf
 
     def _sync_to_measured(self) -> None:
         s = self._s
         if s.measured is not None:
             s.q = np.clip(s.measured.position, self._limits.q_min, self._limits.q_max)
+            if self._space is not None:
+                self._space.observe(s.q)
         s.dq_prev = np.zeros_like(s.q)
 
     # --- holding and moving -------------------------------------------------------------
@@ -377,11 +345,16 @@ class Controller:
         # Follow the drive while holding, so that a later enable continues from where it is.
         if s.measured is not None and self.drive_fresh(now):
             self._sync_to_measured()
-        s.mode = Mode.STOPPED if s.stop_latched else Mode.DRIVE_LOST
+        s.damper_limited = s.collision_stop = False
+        if s.stop_latched:
+            s.mode, code = Mode.STOPPED, StatusCode.ESTOP
+        elif s.drive_lost_latched:
+            s.mode, code = Mode.DRIVE_LOST, StatusCode.DRIVE_LOST
+        else:
+            s.mode, code = Mode.DRIVE_FAULT, StatusCode.DRIVE_FAULT
         T, J = self.robot.kinematics(s.q)
         zero = np.zeros_like(s.q)
         cmd = Command(s.q.copy(), zero, enabled=False, stop_latched=s.stop_latched)
-        code = StatusCode.ESTOP if s.stop_latched else StatusCode.DRIVE_LOST
         return cmd, self._status(now, code, T, J, 0.0, math.nan, math.nan, saturated=False)
 
     def _move(self, now: float) -> tuple[Command, Status]:
@@ -395,6 +368,7 @@ class Controller:
                 setattr(s, attr, None)
                 s.stale_halt = True
                 s.target = None
+        plan = self._plan
         lam = 0.0
         err_p = err_r = math.nan
         harmonic = None
@@ -408,10 +382,32 @@ class Controller:
             if s.twist is not None:
                 s.mode = Mode.TWIST_JOG
                 T_cur = self.robot.fk(s.q)
-                T_goal = self._integrate_twist(T_cur, s.twist[0], dt)
+                T_goal = integrate_twist(
+                    T_cur, s.twist[0], dt, cfg.ee_speed_max, cfg.ee_angular_speed_max
+                )
             elif s.target is not None:
                 s.mode = Mode.TARGET
-                T_goal = s.target.T_base_target
+                T_cur = self.robot.fk(s.q)
+                e = pose_error(s.target.T_base_target, T_cur)
+                err_p, err_r = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
+                if s.stalled:
+                    T_goal = None  # given up: brake to rest and stay there
+                else:
+                    # Ask for a fixed fraction of the remaining error per tick (the IK step
+                    # clamps it to the speed limit further out): the commanded speed then
+                    # falls in proportion to the distance left, at a rate every joint's
+                    # a_max / v_max allows, so the approach stops at the target instead of
+                    # overshooting it under the acceleration limits.
+                    g = self._approach_fraction
+                    T_goal = interpolate_pose(T_cur, s.target.T_base_target, g)
+                    # Self-motion stops for the final approach (where the step is below the
+                    # speed limit): what it leaks into the task each tick would otherwise
+                    # hold the error at leak / g, and the arm must come to rest to settle.
+                    p = self._params
+                    if g * err_p <= p.max_linear_step and g * err_r <= p.max_angular_step:
+                        s.polish = True
+                    if s.polish:
+                        plan = self._plan_polish
             else:
                 s.mode = Mode.HOLD
                 T_goal = None
@@ -419,117 +415,90 @@ class Controller:
                 T, J = self.robot.kinematics(s.q)
                 dq = np.clip(np.zeros_like(s.q), lo, hi)  # decelerate within a_max
             else:
-                r = ik_step(
-                    self.robot,
-                    s.q,
-                    T_goal,
-                    self._params,
-                    dt=dt,
-                    dq_prev=s.dq_prev,
-                    limits=self._limits,
-                    bounds=(lo, hi),
-                )
+                r = plan.step(s.q, T_goal, dt=dt, dq_prev=s.dq_prev, bounds=(lo, hi))
                 T, J, dq, lam = r.T_base_ee, r.J_base, r.dq, r.lam
+                if self._space is not None:  # the clearance self-motion (off by default)
+                    rate, d_ds = cfg.clearance_null_space_rate, cfg.space_distances[:2]
+                    dq = self._space.null_step(s.q, J, dq, dt, (lo, hi), rate, d_ds)
                 if self._config.ik.damping is DampingMeasure.HARMONIC:
                     harmonic = r.measure
-                if s.mode is Mode.TARGET:
-                    err_p, err_r = r.error_position, r.error_rotation
-        dq = self._limit_ee_speed(T, J, dq, dt, lo, hi)
+        speeds = (cfg.ee_speed_max, cfg.ee_angular_speed_max)
+        dq = limit_ee_speed(
+            self.robot, self._limits, s.q, s.dq_prev, T, J, dq, dt, (lo, hi), speeds
+        )
         q_next = np.clip(s.q + dq, self._limits.q_min, self._limits.q_max)
         dq = q_next - s.q
-        # a joint sits at its (margin-shrunk) limit while something drives the arm
-        at_limit = s.mode is not Mode.HOLD and bool(
+        s.damper_limited = s.collision_stop = False
+        if self._space is not None:
+            ctx = (self.robot, self._limits, s.q, q_next, dq, dt, (lo, hi), J, speeds)
+            jog = s.mode in (Mode.TWIST_JOG, Mode.JOINT_JOG)  # shortened, not projected
+            r = self._space.step(*ctx, cfg.space_distances, jog)
+            q_next, dq, s.damper_limited, s.collision_stop = r
+            if s.damper_limited or s.collision_stop:
+                s.damper_at = now
+        # a joint sits at its (margin-shrunk) limit
+        at_limit = bool(
             np.any(q_next <= self._limits.q_min + AT_LIMIT_EPS)
             or np.any(q_next >= self._limits.q_max - AT_LIMIT_EPS)
         )
         s.q = q_next
         s.dq_prev = dq
+        activity = track_activity(s, cfg, now, err_p, err_r, dq)
         cmd = Command(q_next.copy(), dq / dt, enabled=True, stop_latched=False)
-        return cmd, self._status(
-            now, None, T, J, lam, err_p, err_r, saturated=at_limit, harmonic=harmonic
+        status = self._status(
+            now,
+            None,
+            T,
+            J,
+            lam,
+            err_p,
+            err_r,
+            saturated=at_limit,
+            harmonic=harmonic,
+            activity=activity,
         )
-
-    def _integrate_twist(self, T: np.ndarray, jog: TwistJog, dt: float) -> np.ndarray:
-        cfg = self._config
-        v = np.asarray(jog.linear, dtype=float)
-        w = np.asarray(jog.angular, dtype=float)
-        if jog.frame == "tool":
-            v = T[:3, :3] @ v
-            w = T[:3, :3] @ w
-        nv, nw = float(np.linalg.norm(v)), float(np.linalg.norm(w))
-        if nv > cfg.ee_speed_max:
-            v = v * (cfg.ee_speed_max / nv)
-        if nw > cfg.ee_angular_speed_max:
-            w = w * (cfg.ee_angular_speed_max / nw)
-        T_goal = T.copy()
-        T_goal[:3, 3] += v * dt
-        angle = float(np.linalg.norm(w)) * dt
-        if angle > 0:
-            axis = w / np.linalg.norm(w)
-            K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-            R = np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * (K @ K)
-            T_goal[:3, :3] = R @ T[:3, :3]
-        return T_goal
-
-    def _limit_ee_speed(self, T, J, dq, dt, lo, hi) -> np.ndarray:
-        """Bound the end-effector speed while keeping the joint limits of `step_bounds`.
-
-        1. Scale dq on the linearisation J dq, then on the true displacement FK(q + dq) -
-           FK(q), inside the full box (position, velocity, acceleration).
-        2. If the acceleration box forbids that (it can force a joint to keep moving), brake
-           every joint in proportion, as hard as the tightest joint's a_max allows: to first
-           order this scales the previous, compliant, end-effector motion down.
-        3. Last resort: the position and velocity box only (the speed limit outranks a_max).
-        """
-        s = self._s
-        cfg = self._config
-        v_lim, w_lim = cfg.ee_speed_max * dt, cfg.ee_angular_speed_max * dt
-        v = J[:3] @ dq
-        w = J[3:] @ dq
-        nv, nw = math.sqrt(float(v @ v)), math.sqrt(float(w @ w))
-        scale = min(1.0, v_lim / nv if nv > 0 else 1.0, w_lim / nw if nw > 0 else 1.0)
-
-        def displacement(c):
-            return float(np.linalg.norm(self.robot.fk(s.q + c)[:3, 3] - T[:3, 3]))
-
-        cand = np.clip(dq * scale, lo, hi) if scale < 1.0 else dq
-        if not cand.any():
-            return cand
-        for _ in range(3):
-            moved = displacement(cand)
-            if moved <= v_lim:
-                return cand
-            cand = np.clip(cand * (0.999 * v_lim / moved), lo, hi)
-        adt2 = self._limits.a_max * dt * dt
-        mag = np.abs(s.dq_prev)
-        if np.any(mag > 0):
-            brake = max(0.0, 1.0 - float(np.min(adt2[mag > 0] / mag[mag > 0])))
-            cand = np.clip(brake * s.dq_prev, *step_bounds(s.q, self._limits, dt))
-            if displacement(cand) <= v_lim:
-                return cand
-        lo, hi = step_bounds(s.q, self._limits, dt)
-        cand = np.clip(dq * scale, lo, hi)
-        for _ in range(3):
-            moved = displacement(cand)
-            if moved <= v_lim:
-                break
-            cand = np.clip(cand * (0.999 * v_lim / moved), lo, hi)
-        return cand
+        if s.mode is Mode.HOLD and not dq.any():
+            s.stale_halt = False  # the expired jog has braked to rest: nothing is wrong now
+        return cmd, status
 
     # --- status -------------------------------------------------------------------------
 
     def _status(
-        self, now, code, T, J, lam, err_p, err_r, *, saturated: bool, harmonic: float | None = None
+        self,
+        now,
+        code,
+        T,
+        J,
+        lam,
+        err_p,
+        err_r,
+        *,
+        saturated: bool,
+        harmonic: float | None = None,
+        activity: Activity | None = None,
     ) -> Status:
+        """The tick's status; `code` None: classified here; `activity` None: holding
+        (stopped or drive lost)."""
         s = self._s
         block = J[self._block_index]
         m = measures.all_measures(block, self._W) if self._detail else None
+        if harmonic is None:
+            harmonic = m.harmonic_isotropy if m is not None else measures.harmonic_isotropy(block)
+        if activity is None:
+            if s.stop_latched:
+                activity = Activity.STOPPED
+            elif s.drive_lost_latched:
+                activity = Activity.DRIVE_LOST
+            else:
+                activity = Activity.DRIVE_FAULT
+        conditions = self._conditions(now, harmonic, saturated)
         if code is None:
-            if harmonic is None:
-                harmonic = (
-                    m.harmonic_isotropy if m is not None else measures.harmonic_isotropy(block)
-                )
-            code = self._classify(now, harmonic, err_p, err_r, saturated)
+            code = classify(activity, conditions)
+        if m is None and code is not s.last_code:
+            # the loop publishes every change of code, also on ticks without detail: such a
+            # status must carry its measures too (readers take the newest status as a whole)
+            m = measures.all_measures(block, self._W)
+        s.last_code = code
         return Status(
             tick=s.tick,
             time=now,
@@ -546,31 +515,52 @@ class Controller:
             error_position=err_p,
             error_rotation=err_r,
             drive_connected=self.drive_fresh(now),
-            enabled=not (s.stop_latched or s.drive_lost_latched),
+            enabled=not self._holding(),
             stop_latched=s.stop_latched,
             rejected=s.rejected,
             last_rejection=s.last_rejection,
             config_version=s.config_version,
+            activity=activity,
+            conditions=conditions,
+            drive_fault=s.drive_fault,
+            drive_faults={
+                k: s.boundary_faults.get(k, 0) + s.own_faults.get(k, 0)
+                for k in (kind.value for kind in DriveFaultKind)
+            },
+            clearance=self.clearance,
+            environment=None if self._space is None else self._space.environment_name,
+            environment_version=s.environment_version,
         )
 
-    def _classify(self, now, harmonic, err_p, err_r, saturated) -> StatusCode:
+    def _conditions(self, now, harmonic, at_limit) -> tuple[Condition, ...]:
         s = self._s
-        cfg = self._config
-        if now - s.rejected_at <= INVALID_INPUT_HOLD_S:
-            return StatusCode.INVALID_INPUT
-        if s.stale_halt:
-            return StatusCode.HALTED_STALE_INPUT
-        if saturated:
-            return StatusCode.JOINT_LIMIT
-        if harmonic < cfg.ik.threshold and s.mode is not Mode.HOLD:
-            return StatusCode.NEAR_SINGULAR
-        if s.mode is Mode.TARGET:
-            if err_p <= cfg.converged_position_m and err_r <= cfg.converged_rotation_rad:
-                return StatusCode.CONVERGED
-            return StatusCode.TRACKING
-        if s.mode in (Mode.TWIST_JOG, Mode.JOINT_JOG):
-            return StatusCode.TRACKING
-        return StatusCode.IDLE
+        held = (
+            (Condition.INVALID_INPUT, now - s.rejected_at <= INVALID_INPUT_HOLD_S),
+            (Condition.INPUT_STALE, s.stale_halt),
+            (Condition.JOINT_LIMIT, at_limit),
+            (Condition.NEAR_SINGULAR, bool(harmonic < self._config.ik.threshold)),
+            (Condition.NEAR_COLLISION, s.damper_limited or (s.stalled and s.blocked)),
+            (Condition.COLLISION_STOP, s.collision_stop),
+        )
+        return tuple(c for c, holds in held if holds)
+
+    def replace_environment(self, now: float, checker: CollisionChecker | None) -> bool:
+        """Put `checker` (None: no environment) in force between two ticks, unless the
+        arm is enabled or the commanded configuration is nearer than d_s to it (refused:
+        INVALID_INPUT, the old one stays). Builds nothing (the caller built the checker)."""
+        try:
+            if not self._holding():
+                raise InvalidInput("the arm is enabled: stop it first")
+            self._space = (
+                None
+                if checker is None
+                else SpaceGuard.start(checker, self._s.q, self._config.security_distance_m)
+            )
+        except InvalidInput as exc:
+            self._reject(now, f"environment refused: {exc}")
+            return False
+        self._s.environment_version += 1
+        return True
 
     # --- read-only views for the loop ---------------------------------------------------
 
@@ -583,6 +573,11 @@ class Controller:
     def q(self) -> np.ndarray:
         return self._s.q.copy()
 
+    @property
+    def clearance(self) -> Clearance | None:
+        """The commanded configuration's clearance (None without an environment)."""
+        return None if self._space is None else self._space.clearance
+
     def current_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """(position [m], wxyz) of the commanded end-effector pose."""
         T = self.robot.fk(self._s.q)
@@ -590,7 +585,9 @@ class Controller:
 
 
 __all__ = [
+    "Activity",
     "Command",
+    "Condition",
     "Controller",
     "Event",
     "EventKind",

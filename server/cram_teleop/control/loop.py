@@ -4,17 +4,21 @@ Callbacks from other threads (zenoh, viser, HTTP) only call the `submit_*` metho
 put a validated value into a one-slot mailbox (newest wins) or, for discrete events such as
 stop, into a bounded queue (never dropped silently). The loop thread reads them once per
 tick, calls `Controller.tick`, and hands the command to a `CommandSink` that must not block.
+The ticks follow `control.rate.FixedRate` (absolute deadlines; missed ones caught up within
+`CATCH_UP_S`, re-phased beyond).
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import math
 import threading
 import time
+import typing
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Generic, Protocol, TypeVar
 
 import numpy as np
@@ -28,13 +32,27 @@ from cram_teleop.control.controller import (
     Status,
     TickInputs,
 )
+from cram_teleop.control.drive_guard import DriveStateGuard
+from cram_teleop.control.rate import CATCH_UP_S as CATCH_UP_S  # re-exported
+from cram_teleop.control.rate import FixedRate
+from cram_teleop.control.rate import next_tick_deadline as next_tick_deadline  # re-exported
+from cram_teleop.control.status import Shape, WireField
+from cram_teleop.control.transitions import (
+    WARNING_KINDS,
+    Transition,
+    TransitionKind,
+    TransitionMonitor,
+)
+from cram_teleop.core.collision import CollisionChecker
 from cram_teleop.core.inputs import JointJog, PoseTarget, TwistJog
+from cram_teleop.core.jsonsafe import json_safe
 
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 MAX_PENDING_EVENTS = 256
 STATS_REFRESH_S = 0.5  # how often the loop recomputes its timing statistics
+DRIVE_FAULT_LOG_EVERY_S = 1.0  # rejected drive states: at most one log line this often
 
 
 class Mailbox(Generic[T]):
@@ -86,9 +104,13 @@ def command_flags(cmd: Command) -> int:
     return (FLAG_ENABLED if cmd.enabled else 0) | (FLAG_STOP_LATCHED if cmd.stop_latched else 0)
 
 
+def _stat(description: str) -> dict:
+    return {"description": description}
+
+
 @dataclass(frozen=True)
 class LoopStats:
-    """Timing of the loop over its recent ticks.
+    """Timing of the loop over its recent ticks (JSON: `to_json`, whose keys `LOOP` declares).
 
     Attributes:
         rate_hz: achieved tick rate [Hz].
@@ -98,11 +120,36 @@ class LoopStats:
         overruns: ticks whose computation exceeded the period.
     """
 
-    rate_hz: float
-    period_error_median_s: float
-    period_error_p99_s: float
-    period_error_max_s: float
-    overruns: int
+    rate_hz: float = field(metadata=_stat("achieved loop rate [Hz]"))
+    period_error_median_s: float = field(metadata=_stat("median period error [s]"))
+    period_error_p99_s: float = field(metadata=_stat("p99 period error [s]"))
+    period_error_max_s: float = field(metadata=_stat("max period error [s]"))
+    overruns: int = field(metadata=_stat("ticks longer than the period"))
+
+    def to_json(self, rate_setpoint_hz: float) -> dict:
+        """The status's ``loop`` object (keys in `LOOP`'s order): these statistics and the
+        configured rate [Hz], strict JSON (non-finite numbers are None)."""
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return json_safe({**d, "rate_setpoint_hz": rate_setpoint_hz})
+
+
+LOOP = Shape(
+    "Loop",
+    (
+        *(
+            WireField(f.name, t, True, f.metadata["description"], default=(None,))
+            for f, t in zip(
+                dataclasses.fields(LoopStats),
+                typing.get_type_hints(LoopStats).values(),
+                strict=True,
+            )
+        ),
+        WireField("rate_setpoint_hz", float, True, "configured rate [Hz]", default=(None,)),
+    ),
+)
+"""The JSON form of `LoopStats.to_json`: the ``loop`` object that the controller's bus adapter
+adds to each status; every key may be null (NaN before the loop has timed two ticks) or, from
+a controller of another version, absent (then None)."""
 
 
 class ControlLoop:
@@ -139,16 +186,26 @@ class ControlLoop:
         self._joint_jog: Mailbox[tuple[JointJog, float, str]] = Mailbox()
         self._measured: Mailbox[MeasuredState] = Mailbox()
         self._alive: Mailbox[bool] = Mailbox()
+        self._environment: Mailbox[tuple[CollisionChecker | None]] = Mailbox()
+        robot = controller.robot
+        self.drive_guard = DriveStateGuard(
+            robot.limits.q_min, robot.limits.q_max, robot.is_revolute
+        )
+        self._fault_log_lock = threading.Lock()
+        self._fault_logged_at = -math.inf
+        self._fault_unlogged = 0
         self._events: collections.deque[Event] = collections.deque()
         self.dropped_events = 0
         self._events_lock = threading.Lock()
         self._stop_requested = threading.Event()
         self._thread: threading.Thread | None = None
         self._periods = collections.deque(maxlen=stats_window)
-        self._overruns = 0
+        self._rate = FixedRate(lambda: self.controller.config.dt)
         self._stats = LoopStats(math.nan, math.nan, math.nan, math.nan, 0)
         self._last_status: Status | None = None
         self._status_lock = threading.Lock()
+        self._monitor = TransitionMonitor(controller)
+        self._transition_sinks: list[Callable[[Transition], None]] = []
 
     # --- inputs (any thread) ------------------------------------------------------------
 
@@ -161,11 +218,58 @@ class ControlLoop:
     def submit_joint_jog(self, jog: JointJog, source: str = "") -> None:
         self._joint_jog.put((jog, self._clock(), source))
 
-    def submit_measured(self, position: np.ndarray, seq: int, flags: int = 0) -> None:
-        self._measured.put(MeasuredState(position, seq, self._clock(), flags))
+    def submit_measured(
+        self,
+        position: np.ndarray,
+        seq: int,
+        flags: int = 0,
+        *,
+        velocity: np.ndarray | None = None,
+        source: str | None = None,
+    ) -> bool:
+        """Validate a drive state (`DriveStateGuard`) and put it into the mailbox.
+
+        A rejected state is counted, logged at most once a second, and reported to the
+        controller (DRIVE_FAULT) instead; it never reaches the mailbox.
+
+        Args:
+            position: (n,) measured positions [m, rad].
+            seq: the state's sequence number.
+            flags: the drive's flags word.
+            velocity: (n,) measured velocities [m/s, rad/s], when known.
+            source: the publisher's id (from Zenoh), or None.
+
+        Returns:
+            Whether the state was accepted.
+        """
+        now = self._clock()
+        timeout = self.controller.config.drive_timeout_s
+        fault = self.drive_guard.check(position, velocity, seq, source, now, timeout)
+        if fault is None:
+            self._measured.put(MeasuredState(position, seq, now, flags))
+            return True
+        with self._fault_log_lock:
+            self._fault_unlogged += 1
+            if now - self._fault_logged_at < DRIVE_FAULT_LOG_EVERY_S:
+                return False
+            count, self._fault_unlogged = self._fault_unlogged, 0
+            self._fault_logged_at = now
+        log.warning(
+            "drive state rejected: %s (%d rejected since the last report; totals %s)",
+            fault.reason,
+            count,
+            fault.counts,
+        )
+        return False
 
     def submit_drive_alive(self, alive: bool) -> None:
         self._alive.put(alive)
+
+    def submit_environment(self, checker: CollisionChecker | None) -> None:
+        """Put a new environment's checker (None: no environment) in force at the next tick
+        boundary (`Controller.replace_environment`). Build it in the caller's thread: a
+        checker takes 100 ms or more to build, the swap nothing."""
+        self._environment.put((checker,))
 
     def submit_event(self, event: Event) -> None:
         with self._events_lock:
@@ -192,6 +296,27 @@ class ControlLoop:
             raise RuntimeError("add tick hooks before starting the loop")
         self._tick_hooks.append(hook)
 
+    def add_transition_sink(self, sink: Callable[[Transition], None]) -> None:
+        """Call `sink(transition)` for every safety transition, in the loop thread (before
+        `start`). It must not block: a recorder queues, it does not write."""
+        if self._thread is not None:
+            raise RuntimeError("add transition sinks before starting the loop")
+        self._transition_sinks.append(sink)
+
+    def note(self, kind: TransitionKind, reason: str, source: str = "") -> None:
+        """Log and hand on a transition the loop cannot see in a status (the controller's
+        start, a failed tick). Call it from the loop thread, or before `start`."""
+        self._emit(Transition(kind, self.controller.ticks, self._clock(), reason, source))
+
+    def _emit(self, transition: Transition) -> None:
+        level = logging.WARNING if transition.kind in WARNING_KINDS else logging.INFO
+        log.log(level, "%s", transition.log_line())
+        for sink in self._transition_sinks:
+            try:
+                sink(transition)
+            except Exception:
+                log.exception("a transition sink failed")
+
     # --- outputs (any thread) -----------------------------------------------------------
 
     @property
@@ -207,14 +332,14 @@ class ControlLoop:
     def _compute_stats(self) -> LoopStats:
         periods = np.array(self._periods, dtype=float)
         if periods.size < 2:
-            return LoopStats(math.nan, math.nan, math.nan, math.nan, self._overruns)
+            return LoopStats(math.nan, math.nan, math.nan, math.nan, self._rate.late)
         err = np.abs(periods - self.controller.config.dt)
         return LoopStats(
             float(1.0 / periods.mean()),
             float(np.median(err)),
             float(np.percentile(err, 99)),
             float(err.max()),
-            self._overruns,
+            self._rate.late,
         )
 
     # --- lifetime -----------------------------------------------------------------------
@@ -254,10 +379,15 @@ class ControlLoop:
             measured=self._measured.take(),
             drive_alive=self._alive.take(),
             events=self._drain_events(),
+            drive_fault=self.drive_guard.take_report(),
         )
         now = self._clock()
+        environment = self._environment.take()
+        if environment is not None:
+            self.controller.replace_environment(now, environment[0])
         tick = self.controller.ticks + 1
-        detail = bool(self._tick_hooks) or tick % self._status_every == 0
+        publish = tick % self._status_every == 0
+        detail = publish or bool(self._tick_hooks)  # a hook (the recorder) gets every detail
         cmd, status = self.controller.tick(now, inputs, detail=detail)
         try:
             self._sink.publish_command(cmd.position, cmd.velocity, command_flags(cmd))
@@ -266,12 +396,14 @@ class ControlLoop:
         prev = self._last_status
         with self._status_lock:
             self._last_status = status
-        if detail or prev is None or prev.code is not status.code:
+        if publish or prev is None or prev.code is not status.code:
             for sink in self._status_sinks:
                 try:
                     sink.publish_status(status)
                 except Exception:
                     log.exception("publishing the status failed")
+        for transition in self._monitor.observe(status, inputs):
+            self._emit(transition)
         for hook in self._tick_hooks:
             try:
                 hook(cmd, status, inputs)
@@ -280,32 +412,33 @@ class ControlLoop:
         return cmd, status
 
     def _run(self) -> None:
-        clock = time.perf_counter
-        next_deadline = clock()
         last_start = None
-        stats_at = next_deadline
-        while not self._stop_requested.is_set():
-            dt = self.controller.config.dt
-            now = clock()
+        stats_at = -math.inf
+        failing = False
+
+        def tick(now: float) -> None:
+            nonlocal last_start, stats_at, failing
             if last_start is not None:
                 self._periods.append(now - last_start)
                 if now - stats_at > STATS_REFRESH_S:
                     self._stats = self._compute_stats()
                     stats_at = now
+            else:
+                stats_at = now
             last_start = now
             try:
                 self.step_once()
-            except Exception:  # never let a bug end the loop silently: log and hold
+                failing = False
+            except Exception as exc:  # never let a bug end the loop silently: log and hold
                 log.exception("control tick failed; stopping motion")
-                self.stop_motion("loop")
-            next_deadline += dt
-            remaining = next_deadline - clock()
-            if remaining > 0:
-                time.sleep(remaining)
-            else:
-                self._overruns += 1
-                if remaining < -5 * dt:  # far behind: re-phase instead of bursting
-                    next_deadline = clock()
+                if not failing:  # one transition for a run of failing ticks
+                    self.note(TransitionKind.FAULT, f"control tick failed: {exc!r}", "loop")
+                failing = True
+                self.submit_event(
+                    Event(EventKind.STOP, reason="a control tick failed", source="loop")
+                )
+
+        self._rate.run(tick, self._stop_requested)
 
 
 def try_realtime_priority(priority: int = 50) -> bool:

@@ -1,20 +1,24 @@
 """Compiled kernels of the IK step (numba, nopython mode): the hot path of the controller.
 
-One implementation of each piece, called from `ik.py`, `limits.py`, `robot.py` and
-`measures.py`; nothing here validates its input (the callers do, at the boundary). Arrays are
-float64 and C-contiguous, angles in rad, lengths in m. The numbers follow the readable
-NumPy formulation kept in the test suite (`tests/core/reference_ik.py`), which the tests
-compare against this to 1e-12.
+One implementation of each piece, called from `ik.py`, `limits.py` and `measures.py`; nothing
+here validates its input (the callers do, at the boundary). Arrays are float64, angles in rad,
+lengths in m. The numbers follow the readable NumPy form kept in the tests
+(`tests/core/reference_ik.py`), which they compare against this.
 
 Why compiled: one step needs some 25 tiny array operations (pose error, measure, a 6 x 6
 solve, null space, the step box); in NumPy each costs 1-3 µs of call overhead, so a step took
 ~200 µs. Here it is a few µs. `cache=True` stores the machine code beside this file (or in
 `NUMBA_CACHE_DIR`), so only the first process on a machine pays the compile time.
+
+Each packed argument has one layout, a named tuple below: callers pack by field name, kernels
+index by field name (`fparams[FLOAT.alpha]`). They live here as numba checks its cache against
+this file only: a layout changed elsewhere would leave stale machine code.
 """
 
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numpy as np
 from numba import njit
@@ -23,13 +27,11 @@ from numba import types as nt
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 
-def _ro(ndim: int, dtype=nt.float64):
-    """Any array of that dtype and ndim (read-only or not, any layout): an input."""
+def _ro(ndim: int, dtype=nt.float64):  # an input: any array of that dtype and ndim
     return nt.Array(dtype, ndim, "A", readonly=True)
 
 
-def _rw(ndim: int):
-    """A writable float64 array: an output."""
+def _rw(ndim: int):  # an output: a writable float64 array
     return nt.Array(nt.float64, ndim, "A")
 
 
@@ -40,10 +42,27 @@ def _rw(ndim: int):
 DAMP_HARMONIC, DAMP_WHIM, DAMP_LCI, DAMP_ISOTROPY, DAMP_CONSTANT, DAMP_NONE = range(6)
 # null-space codes (ik.NullSpace); NULL_GIVEN: H computed by the caller (WHIM ascent)
 NULL_PAPER, NULL_SMOOTH, NULL_GIVEN, NULL_NONE = range(4)
-# indices into the packed float parameters
-P_LAMBDA_MAX, P_THRESHOLD, P_CONSTANT_LAMBDA, P_ALPHA, P_DEAD_ZONE, P_MAX_LIN, P_MAX_ANG = range(7)
-# rows of the packed limits
-L_QMIN, L_QMAX, L_VMAX, L_AMAX, L_CENTRE, L_SCALE = range(6)
+
+# The layouts. The float parameters of a step (`fparams`), named as in `IKParams`:
+StepScalars = namedtuple(
+    "StepScalars",
+    "lambda_max threshold constant_lambda alpha dead_zone max_linear_step max_angular_step",
+)
+# The integer parameters (`iparams`): the joint the end effector hangs on (-1: the base), the
+# DAMP_* and NULL_* codes, and the rows [row0, row1) of J that the damping measure sees:
+StepCodes = namedtuple("StepCodes", "ee_joint damping null_mode row0 row1")
+# The rows of the packed limits (6, n): `JointLimits.packed`, and the step's `lim`, whose
+# q_centre and angle_scale (of H(q), eq. 24) are always the robot's own:
+LimitRows = namedtuple("LimitRows", "q_min q_max v_max a_max q_centre angle_scale")
+# The step's fixed arguments (its `plan`): placements (n + 1, 4, 4), the joints' then the end
+# effector's; axes (n, 3); revolute (n,); lim (6, n) as LimitRows; fparams as StepScalars;
+# iparams (int64) as StepCodes; cols (int64): the columns of J the measure sees; W (m, m):
+StepArgs = namedtuple("StepArgs", "placements axes revolute lim fparams iparams cols W")
+
+# The index of each field (a global named tuple is a compile-time constant to numba).
+FLOAT = StepScalars._make(range(len(StepScalars._fields)))
+CODE = StepCodes._make(range(len(StepCodes._fields)))
+ROW = LimitRows._make(range(len(LimitRows._fields)))
 
 RANK_RTOL = 1e-14  # as measures._RANK_RTOL
 LSTSQ_RCOND = 6 * np.finfo(np.float64).eps  # numpy's rcond=None for a 6 x 6 system
@@ -299,13 +318,13 @@ def step_bounds(q, lim, dt, dq_prev, has_prev, lo, hi):
     """
     n = q.shape[0]
     for i in range(n):
-        lo[i] = lim[L_QMIN, i] - q[i]
-        hi[i] = lim[L_QMAX, i] - q[i]
+        lo[i] = lim[ROW.q_min, i] - q[i]
+        hi[i] = lim[ROW.q_max, i] - q[i]
     if dt <= 0.0:
         return
     for i in range(n):
-        vdt = lim[L_VMAX, i] * dt
-        adt2 = lim[L_AMAX, i] * dt * dt
+        vdt = lim[ROW.v_max, i] * dt
+        adt2 = lim[ROW.a_max, i] * dt * dt
         # Braking: after the step at speed dq/dt the stopping distance (dq/dt)^2 / (2 a) must
         # fit in what remains: dq^2 / (2 a dt^2) <= d - dq => dq <= adt2 (sqrt(1 + 2 d / adt2) - 1).
         # It can only bind within v_max^2 / (2 a_max) + v_max dt of a limit: skipped elsewhere.
@@ -335,17 +354,17 @@ def null_space(q, lim, dead_zone, code, H):
         j = 0
         best = -1.0
         for i in range(n):
-            s = abs((q[i] - lim[L_CENTRE, i]) * lim[L_SCALE, i])
+            s = abs((q[i] - lim[ROW.q_centre, i]) * lim[ROW.angle_scale, i])
             if s > best:
                 best, j = s, i
         if best <= dead_zone:
             return False
-        H[j] = (q[j] - lim[L_CENTRE, j]) * lim[L_SCALE, j]  # sgn(s_j) max|s|, eq. (23)
+        H[j] = (q[j] - lim[ROW.q_centre, j]) * lim[ROW.angle_scale, j]  # sgn(s_j) max|s| (23)
         return True
     if code == NULL_SMOOTH:
         any_ = False
         for i in range(n):
-            s = (q[i] - lim[L_CENTRE, i]) * lim[L_SCALE, i]
+            s = (q[i] - lim[ROW.q_centre, i]) * lim[ROW.angle_scale, i]
             excess = abs(s) - dead_zone
             if excess > 0.0:
                 H[i] = excess if s > 0.0 else -excess
@@ -507,65 +526,36 @@ def _saturate(J, dx, lam, alpha, H, use_h, dq, lo, hi):
     return count
 
 
-# indices into the packed integer parameters
-I_EE_JOINT, I_DAMPING, I_NULL_MODE, I_ROW0, I_ROW1 = range(5)
-
+_STEP_ARGS = StepArgs(
+    _ro(3), _ro(2), _ro(1, nt.boolean), _ro(2), _ro(1), _ro(1, nt.int64), _ro(1, nt.int64), _ro(2)
+)
 _IK_STEP_ARGS = (
     _ro(1),  # q (n,)
     _ro(2),  # T_target (4, 4)
-    _ro(3),  # placements (n + 1, 4, 4): the joints', then the end effector's
-    _ro(2),  # axes (n, 3)
-    _ro(1, nt.boolean),  # revolute (n,)
-    _ro(2),  # lim (6, n)
-    _ro(1),  # fparams (P_*)
-    _ro(1, nt.int64),  # iparams (I_*)
-    _ro(1, nt.int64),  # cols of the measure's block
-    _ro(2),  # W (m, m)
+    nt.Tuple(tuple(_STEP_ARGS)),  # plan: a StepArgs as a plain tuple
     _ro(1),  # H_given (n,) for NULL_GIVEN, else empty
     nt.float64,  # dt [s], <= 0: no time constraints
     _ro(1),  # dq_prev (n,), or empty: no acceleration constraint
     _ro(1),  # lo_given (n,), or empty: compute the box
     _ro(1),  # hi_given
-    _rw(1),  # q_next (out)
-    _rw(1),  # dq (out)
-    _rw(2),  # T (out): the current pose
-    _rw(2),  # J (out): the current Jacobian
+    *(_rw(1), _rw(1), _rw(2), _rw(2)),  # out: q_next (n,), dq (n,), the current T and J
 )
 
 
 @njit(_IK_STEP_ARGS, **_JIT)
-def ik_step(
-    q,
-    T_target,
-    placements,
-    axes,
-    revolute,
-    lim,
-    fparams,
-    iparams,
-    cols,
-    W,
-    H_given,
-    dt,
-    dq_prev,
-    lo_given,
-    hi_given,
-    q_next,
-    dq,
-    T,
-    J,
-):
-    """One damped-least-squares step (eq. 21); see ik.ik_step. Writes q_next, dq, T and J;
-    returns (lam, measure, error_position, error_rotation, saturated)."""
+def ik_step(q, T_target, plan, H_given, dt, dq_prev, lo_given, hi_given, q_next, dq, T, J):
+    """One damped-least-squares step (eq. 21), see ik.StepPlan.step; `plan`: a plain-tuple StepArgs.
+    Writes q_next, dq, T, J; returns (lam, measure, error_position, error_rotation, saturated)."""
+    placements, axes, revolute, lim, fparams, iparams, cols, W = plan  # StepArgs' order
     n = q.shape[0]
-    damping, null_mode = iparams[I_DAMPING], iparams[I_NULL_MODE]
-    row0, row1 = iparams[I_ROW0], iparams[I_ROW1]
-    chain_kinematics(q, placements[:n], axes, revolute, iparams[I_EE_JOINT], placements[n], T, J)
+    damping, null_mode = iparams[CODE.damping], iparams[CODE.null_mode]
+    row0, row1 = iparams[CODE.row0], iparams[CODE.row1]
+    chain_kinematics(q, placements[:n], axes, revolute, iparams[CODE.ee_joint], placements[n], T, J)
     e = np.empty(6)
     pose_error(T_target, T, e)
     err_p = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
     err_r = math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])
-    max_lin, max_ang = fparams[P_MAX_LIN], fparams[P_MAX_ANG]
+    max_lin, max_ang = fparams[FLOAT.max_linear_step], fparams[FLOAT.max_angular_step]
     if err_p > max_lin:
         for r in range(3):
             e[r] *= max_lin / err_p
@@ -577,12 +567,12 @@ def ik_step(
     if damping == DAMP_NONE:
         lam = 0.0
     elif damping == DAMP_CONSTANT:
-        lam = fparams[P_CONSTANT_LAMBDA]
+        lam = fparams[FLOAT.constant_lambda]
     else:
         value = block_measure(J, row0, row1, cols, damping, W)
-        lam = fparams[P_LAMBDA_MAX] * max(0.0, 1.0 - value / fparams[P_THRESHOLD])
+        lam = fparams[FLOAT.lambda_max] * max(0.0, 1.0 - value / fparams[FLOAT.threshold])
     # null space, eqs. (22)-(24)
-    alpha = fparams[P_ALPHA]
+    alpha = fparams[FLOAT.alpha]
     H = np.zeros(n)
     use_h = False
     if alpha != 0.0:
@@ -590,7 +580,7 @@ def ik_step(
             H[:] = H_given
             use_h = True
         elif null_mode != NULL_NONE:
-            use_h = null_space(q, lim, fparams[P_DEAD_ZONE], null_mode, H)
+            use_h = null_space(q, lim, fparams[FLOAT.dead_zone], null_mode, H)
     free = np.ones(n, dtype=np.bool_)
     _direction(J, free, e, lam, alpha, H, use_h, dq)
     if lo_given.shape[0] == n:

@@ -2,7 +2,11 @@
 
 `robot_description/cram/dh.toml` (Table 1 of the CRAM paper, in mm and rad) is the single
 source of truth. :func:`read_dh_table` converts it to SI once; :func:`generate_urdf` writes
-the URDF that Pinocchio and the viser scene load. The URDF chain is::
+the URDF that Pinocchio and the viser scene load. Beside them, `cram/configurations.toml` holds
+the robot's named joint configurations and task weights (read by `core.configurations`), and
+`cram/collision.toml` the radii of the collision shapes that the URDF's `<collision>` elements
+carry (:func:`read_collision_radii`; the distances are computed in `core.collision`).
+The URDF chain is::
 
     frame_1 -joint_1-> link_1 -C_1-> frame_2 -joint_2-> link_2 ... link_12 -C_12-> frame_13
 
@@ -32,7 +36,7 @@ _MM = 1e-3  # [m/mm]
 
 
 def robot_description_dir() -> Path:
-    """Directory holding `cram/dh.toml` and `cram/cram.urdf`.
+    """Directory holding `cram/dh.toml`, `cram/cram.urdf` and `cram/configurations.toml`.
 
     The repository's top-level `robot_description/` when running from a checkout, else the
     copy installed inside the package (`cram_teleop/robot_description`).
@@ -52,6 +56,36 @@ def default_dh_path() -> Path:
 def default_urdf_path() -> Path:
     """Path of the generated CRAM URDF."""
     return robot_description_dir() / "cram" / "cram.urdf"
+
+
+def default_configurations_path() -> Path:
+    """Path of CRAM's named configurations and task weights (`core.configurations`)."""
+    return robot_description_dir() / "cram" / "configurations.toml"
+
+
+def default_collision_path() -> Path:
+    """Path of CRAM's collision radii (`cram/collision.toml`)."""
+    return robot_description_dir() / "cram" / "collision.toml"
+
+
+@dataclass(frozen=True)
+class CollisionRadii:
+    """The sizes of the collision shapes that enclose the visual links (SI units).
+
+    Attributes:
+        rail: width of the square box around the rail (the prismatic axis, base frame) [m].
+        carriage: radius of the cylinder about the rail axis on the carriage (link_1) [m].
+        carriage_length: its length along the rail [m].
+        links: per joint j = 1..n, the radius of the sphere at joint j's centre (revolute
+            joints) and of the cylinder along link j's DH segment [m], shape (n,).
+        tip: radius of the sphere at the end-effector frame's origin [m].
+    """
+
+    rail: float
+    carriage: float
+    carriage_length: float
+    links: tuple[float, ...]
+    tip: float
 
 
 @dataclass(frozen=True)
@@ -221,6 +255,50 @@ def read_dh_table(path: str | Path | None = None) -> DHTable:
     )
 
 
+def read_collision_radii(path: str | Path | None = None) -> CollisionRadii:
+    """Read the collision radii TOML (mm, as the DH table) and convert it to metres once.
+
+    Args:
+        path: the TOML file; CRAM's `cram/collision.toml` when None.
+
+    Returns:
+        The radii in metres.
+
+    Raises:
+        RobotModelError: a section or field is missing, or a size is not a finite positive number.
+    """
+    path = Path(path) if path is not None else default_collision_path()
+    with path.open("rb") as f:
+        raw = tomllib.load(f)
+
+    def size(section: str, key: str, value=None) -> float:
+        where = f"{path.name} [{section}] {key}"
+        if value is None:
+            try:
+                value = raw[section][key]
+            except KeyError as exc:
+                raise RobotModelError(f"{where}: missing") from exc
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise RobotModelError(f"{where}: expected a number of mm, got {value!r}")
+        if not (math.isfinite(value) and value > 0):
+            raise RobotModelError(f"{where}: must be finite and > 0, got {value!r}")
+        return float(value) * _MM
+
+    try:
+        links_mm = raw["links"]["radius_mm"]
+    except KeyError as exc:
+        raise RobotModelError(f"{path.name} [links] radius_mm: missing") from exc
+    if not isinstance(links_mm, list) or not links_mm:
+        raise RobotModelError(f"{path.name} [links] radius_mm: expected a list, one per joint")
+    return CollisionRadii(
+        rail=size("rail", "width_mm"),
+        carriage=size("carriage", "radius_mm"),
+        carriage_length=size("carriage", "length_mm"),
+        links=tuple(size("links", f"radius_mm[{j}]", r) for j, r in enumerate(links_mm)),
+        tip=size("tip", "radius_mm"),
+    )
+
+
 # --- URDF generation ---------------------------------------------------------------------
 
 
@@ -253,19 +331,39 @@ def _visual(geometry: str, xyz=(0.0, 0.0, 0.0), rpy=(0.0, 0.0, 0.0), material: s
     )
 
 
+def _collision(geometry: str, xyz=(0.0, 0.0, 0.0), rpy=(0.0, 0.0, 0.0)) -> str:
+    return (
+        "    <collision>\n"
+        f'      <origin xyz="{_vec(xyz)}" rpy="{_vec(rpy)}"/>\n'
+        f"      <geometry>{geometry}</geometry>\n"
+        "    </collision>\n"
+    )
+
+
 def _constant_part(link: DHLink) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
     """xyz and rpy of C = Rz(theta) Tz(d) Tx(a) Rx(alpha) (URDF rpy is Rz(y) Ry(p) Rx(r))."""
     xyz = (link.a * math.cos(link.theta), link.a * math.sin(link.theta), link.d)
     return xyz, (link.alpha, 0.0, link.theta)
 
 
-def generate_urdf(table: DHTable) -> str:
-    """URDF text (SI units) for a DH table, with simple visual geometry.
+def generate_urdf(table: DHTable, radii: CollisionRadii | None = None) -> str:
+    """URDF text (SI units) for a DH table, with simple visual and collision geometry.
 
     Visuals: a rail along the prismatic axis and a carriage on it, a cylinder along each link
     with a non-zero length, a universal-joint body (sphere) at each joint, and an
-    end-effector tip. Joint limits and velocity limits come from the table.
+    end-effector tip. Collisions (sizes from `radii`, CRAM's `collision.toml` when None):
+    a box around the rail, a cylinder about the carriage, a sphere at each revolute joint's
+    centre, a cylinder along each non-zero link segment, a sphere at the tip. Joint limits and
+    velocity limits come from the table.
+
+    Raises:
+        RobotModelError: `radii` has not one link radius per joint.
     """
+    radii = radii if radii is not None else read_collision_radii()
+    if len(radii.links) != table.n:
+        raise RobotModelError(
+            f"collision radii: {len(radii.links)} link radii for a robot of {table.n} joints"
+        )
     materials = {
         "rail": "0.35 0.35 0.4 1",
         "carriage": "0.9 0.55 0.1 1",
@@ -293,6 +391,9 @@ def generate_urdf(table: DHTable) -> str:
             base_visuals += _visual(
                 f'<box size="0.06 0.06 {_f(length)}"/>', centre, material="rail"
             )
+            base_visuals += _collision(
+                f'<box size="{_f(radii.rail)} {_f(radii.rail)} {_f(length)}"/>', centre
+            )
     out.append(link_xml(table.base_frame, base_visuals))
 
     for j, link in enumerate(table.links, start=1):
@@ -300,20 +401,30 @@ def generate_urdf(table: DHTable) -> str:
         child = f"link_{j}"
         axis_type = link.joint
         visuals = ""
+        r_link = radii.links[j - 1]
         if link.joint == "prismatic":
             visuals += _visual('<box size="0.12 0.12 0.08"/>', material="carriage")
+            collisions = _collision(
+                f'<cylinder radius="{_f(radii.carriage)}" length="{_f(radii.carriage_length)}"/>'
+            )
         else:
             visuals += _visual('<sphere radius="0.03"/>', material="ujoint")
+            collisions = _collision(f'<sphere radius="{_f(r_link)}"/>')
         xyz, _ = _constant_part(link)
         seg = np.array(xyz)
         if np.linalg.norm(seg) > 1e-9:
             mid = 0.5 * seg
+            length = _f(float(np.linalg.norm(seg)))
             visuals += _visual(
-                f'<cylinder radius="0.02" length="{_f(float(np.linalg.norm(seg)))}"/>',
+                f'<cylinder radius="0.02" length="{length}"/>',
                 mid,
                 _rpy_aligning_z(seg),
                 material="link",
             )
+            collisions += _collision(
+                f'<cylinder radius="{_f(r_link)}" length="{length}"/>', mid, _rpy_aligning_z(seg)
+            )
+        visuals += collisions
         out.append(link_xml(child, visuals))
         vmax = table.v_max[j - 1]
         out.append(
@@ -333,6 +444,7 @@ def generate_urdf(table: DHTable) -> str:
                 '<cylinder radius="0.012" length="0.03"/>', (0, 0, -0.015), material="tip"
             )
             tip += _visual('<sphere radius="0.015"/>', material="tip")
+            tip += _collision(f'<sphere radius="{_f(radii.tip)}"/>')
         out.append(link_xml(frame, tip))
         cxyz, crpy = _constant_part(link)
         out.append(

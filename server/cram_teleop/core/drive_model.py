@@ -183,6 +183,7 @@ class DriveModel:
         command_velocity=None,
         enabled: bool = True,
         stop: bool = False,
+        watchdog_dt: float | None = None,
     ) -> DriveSample:
         """Advance the drive by dt, taking a new command first if one arrived.
 
@@ -194,6 +195,9 @@ class DriveModel:
                 checked for finiteness, not used by the simulated servo.
             enabled: the command's ENABLED flag.
             stop: the command's stop (STOP_LATCHED) flag.
+            watchdog_dt: the time the watchdog counts for this step [s] (default `dt`): a
+                simulated drive that was itself not scheduled passes less than `dt`, so
+                that its own stall is not taken for the controller's silence.
 
         Returns:
             Positions and velocities after the step (copies).
@@ -207,7 +211,7 @@ class DriveModel:
             self._receive(command_position, command_velocity, enabled, stop)
         else:
             self.last_command_accepted = False
-        self._since_command_s += dt
+        self._since_command_s += dt if watchdog_dt is None else watchdog_dt
 
         limits = self.limits
         adt = limits.a_max * dt

@@ -2,8 +2,11 @@
 
 The velocity ellipsoid of a Jacobian block J (m, n) is {J dq : |dq| <= 1}: its principal axes
 are the eigenvectors u_i of A = J Jᵀ and its radii the singular values σ_i = sqrt(ω_i) of J
-(section 2.3 of the CRAM paper, after eq. 10). By default J is the translational rows x
-revolute columns block (`measures.jacobian_block`), so the radii are in [m/rad].
+(section 2.3 of the CRAM paper, after eq. 10), taken from the SVD of J rather than as square
+roots of eigenvalues of J Jᵀ: at a singularity the SVD's lost radius is ~eps |J|, while the
+root of a rounded zero eigenvalue would be ~sqrt(eps) |J| = 1.5e-8 |J|. By default J is the
+translational rows x revolute columns block (`measures.jacobian_block`), so the radii are
+in [m/rad].
 
 The task ellipsoid W (eq. 19) is compared to J Jᵀ, not to J: Δ_W = 1 exactly when
 J Jᵀ ∝ W (eq. 18). So its radii are sqrt(eig(W)), and to overlay it on the velocity
@@ -49,22 +52,43 @@ class Ellipsoid(NamedTuple):
         return (self.axes * self.radii**2) @ self.axes.T
 
 
-def _from_symmetric(A: NDArray[np.float64]) -> Ellipsoid:
-    """Ellipsoid with squared radii the eigenvalues of the symmetric PSD A (3, 3)."""
-    w, U = np.linalg.eigh(A)  # ascending
-    w = np.maximum(w, 0.0)  # round-off can make a zero eigenvalue slightly negative
+def _oriented(U: NDArray[np.float64], radii: NDArray[np.float64]) -> Ellipsoid:
+    """Ellipsoid from unit axes U (3, 3) (columns, ascending radius) and radii (3,) >= 0.
+
+    Each column's largest component is made positive, then column 2 is negated if needed so
+    that det(U) = +1.
+    """
+    U = np.array(U, dtype=np.float64)
     signs = np.where(U[np.argmax(np.abs(U), axis=0), np.arange(3)] < 0.0, -1.0, 1.0)
     U = U * signs
     if np.linalg.det(U) < 0.0:
         U[:, 2] = -U[:, 2]
     U.setflags(write=False)
-    radii = np.sqrt(w)
+    radii = np.array(radii, dtype=np.float64)
     radii.setflags(write=False)
     return Ellipsoid(U, radii)
 
 
+def _from_symmetric(A: NDArray[np.float64]) -> Ellipsoid:
+    """Ellipsoid with squared radii the eigenvalues of the symmetric PSD A (3, 3).
+
+    eigh is backward stable: each eigenvalue is exact for a matrix within about eps * |A|_2
+    of A. An eigenvalue below 3 * 3 eps * |A|_2 (three rounding errors of an entry, in each of
+    three rows) is therefore zero within rounding and is set to exactly 0, so that a
+    rank-deficient A has an exactly zero radius instead of sqrt(eps) * |A|^(1/2) ~ 1.5e-8.
+    """
+    w, U = np.linalg.eigh(A)  # ascending
+    noise = 9.0 * np.finfo(np.float64).eps * max(float(np.abs(w).max()), 0.0)
+    w = np.where(w <= noise, 0.0, w)
+    return _oriented(U, np.sqrt(w))
+
+
 def velocity_ellipsoid(J_block: ArrayLike) -> Ellipsoid:
-    """The velocity ellipsoid of a Jacobian block: axes of J Jᵀ, radii sqrt(eig(J Jᵀ)).
+    """The velocity ellipsoid of a Jacobian block: its SVD J = U diag(σ) Vᵀ.
+
+    The axes are the left singular vectors (the eigenvectors of J Jᵀ) and the radii the
+    singular values σ_i = sqrt(ω_i), computed from J directly so that they are accurate to
+    about eps * |J| even where J Jᵀ is singular.
 
     Args:
         J_block: (3, n) block of the base Jacobian, e.g. translational rows x revolute
@@ -82,7 +106,13 @@ def velocity_ellipsoid(J_block: ArrayLike) -> Ellipsoid:
         raise ValueError(f"J_block must have shape (3, n), got {J.shape}")
     if not np.isfinite(J).all():
         raise ValueError("J_block has non-finite entries")
-    return _from_symmetric(J @ J.T)
+    # The radii are the singular values of J itself, which the SVD gives to about eps * |J|:
+    # a lost direction has a radius of order 1e-16, not the sqrt(eps) ~ 1.5e-8 that the square
+    # root of a rounded zero eigenvalue of J Jᵀ would give.
+    U, sigma, _ = np.linalg.svd(J, full_matrices=True)  # descending, min(3, n) values
+    radii = np.zeros(3)
+    radii[: sigma.size] = sigma
+    return _oriented(U[:, ::-1], radii[::-1])
 
 
 def task_ellipsoid(W: ArrayLike, trace: float | None = None) -> Ellipsoid:

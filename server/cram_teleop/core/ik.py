@@ -35,6 +35,7 @@ __all__ = [
     "IKParams",
     "NullSpace",
     "SolveResult",
+    "StepPlan",
     "StepResult",
     "damping_lambda",
     "ik_step",
@@ -180,72 +181,129 @@ _ROWS = {"translational": (0, 3), "rotational": (3, 6), "all": (0, 6)}
 _NOTHING = np.zeros(0)
 
 
-class _Packed(NamedTuple):
-    """IKParams as the kernel's arguments (built once per IKParams)."""
+@dataclass(frozen=True, eq=False)
+class StepPlan:
+    """Everything of an IK step that does not change from step to step, built once.
 
-    fparams: np.ndarray
-    damping: int
-    null_mode: int
-    row0: int
-    row1: int
-    W: np.ndarray
+    `StepPlan(robot, params, limits)` packs the chain, the limits and the parameters into the
+    compiled kernel's fixed arguments (`_kernels.StepArgs`, read-only arrays in the layouts
+    `_kernels` defines); :meth:`step` then runs one step with them. Build a plan when the
+    parameters or the limits change (the controller does, on a new configuration), not per
+    step.
 
-
-def _packed(params: IKParams) -> _Packed:
-    packed = params.__dict__.get("_packed")
-    if packed is None:
-        fparams = np.zeros(7)
-        fparams[_kernels.P_LAMBDA_MAX] = params.lambda_max
-        fparams[_kernels.P_THRESHOLD] = params.threshold
-        fparams[_kernels.P_CONSTANT_LAMBDA] = params.constant_lambda
-        fparams[_kernels.P_ALPHA] = params.alpha
-        fparams[_kernels.P_DEAD_ZONE] = params.dead_zone
-        fparams[_kernels.P_MAX_LIN] = params.max_linear_step
-        fparams[_kernels.P_MAX_ANG] = params.max_angular_step
-        row0, row1 = _ROWS[params.rows]
-        packed = _Packed(
-            fparams,
-            _DAMPING_CODE[params.damping],
-            _NULL_CODE[params.null_space],
-            row0,
-            row1,
-            params.W,  # validated, read-only float64 (the kernels take read-only inputs)
-        )
-        params.__dict__["_packed"] = packed  # frozen dataclass: a cache, not a field
-    return packed
-
-
-def _static_args(robot: Robot, limits: JointLimits, params: IKParams) -> tuple:
-    """(chain, limits, the kernel's fixed arguments, WHIM ascent?), cached on `params`.
-
-    The box comes from `limits`; H(q) is scaled by the robot's own limits (eq. 24), as in
-    `null_space_objective`, also when `limits` is a shrunk copy.
+    Attributes:
+        robot: the robot. WHIM ascent computes its H(q) with the robot's Pinocchio workspace,
+            so, like a `Robot`, a plan is for one thread at a time.
+        params: the step parameters.
+        limits: the limits whose box the step keeps to (default `robot.limits`; shrunk ones
+            for a margin). H(q) is scaled by the robot's own limits (eq. 24) either way.
+        args: the kernel's fixed arguments (`_kernels.StepArgs`).
     """
-    chain = robot.chain
-    p = _packed(params)
-    lim = limits.packed.copy()
-    lim[_kernels.L_CENTRE] = robot.limits.q_centre
-    lim[_kernels.L_SCALE] = robot.limits.angle_scale
-    iparams = np.zeros(5, dtype=np.int64)
-    iparams[_kernels.I_EE_JOINT] = chain.ee_joint
-    iparams[_kernels.I_DAMPING] = p.damping
-    iparams[_kernels.I_NULL_MODE] = p.null_mode
-    iparams[_kernels.I_ROW0] = p.row0
-    iparams[_kernels.I_ROW1] = p.row1
-    placements = np.concatenate([chain.placements, chain.M_ee[None]])
-    args = (
-        placements,
-        chain.axes,
-        chain.revolute,
-        lim,
-        p.fparams,
-        iparams,
-        chain.columns[params.cols],
-        p.W,
-    )
-    static = (chain, limits, args, p.null_mode == _kernels.NULL_GIVEN)
-    params.__dict__["_static"] = static  # one entry: the newest (robot, limits) it ran with
-    return static
+
+    robot: Robot
+    params: IKParams
+    limits: JointLimits | None = None
+    args: _kernels.StepArgs = field(init=False, repr=False)
+    _kernel_args: tuple = field(init=False, repr=False)  # `args` as the plain tuple it takes
+    _whim_ascent: bool = field(init=False, repr=False)  # H(q) from NumPy, each step
+
+    def __post_init__(self) -> None:
+        robot, params = self.robot, self.params
+        limits = robot.limits if self.limits is None else self.limits
+        if limits.q_min.shape != (robot.n,):
+            raise InvalidInput(f"limits are for {limits.q_min.shape[0]} joints, not {robot.n}")
+        chain = robot.chain
+        row0, row1 = _ROWS[params.rows]
+        scalars = _kernels.StepScalars._make(
+            getattr(params, f) for f in _kernels.StepScalars._fields
+        )
+        codes = _kernels.StepCodes(
+            ee_joint=chain.ee_joint,
+            damping=_DAMPING_CODE[params.damping],
+            null_mode=_NULL_CODE[params.null_space],
+            row0=row0,
+            row1=row1,
+        )
+        rows = _kernels.LimitRows(
+            q_min=limits.q_min,
+            q_max=limits.q_max,
+            v_max=limits.v_max,
+            a_max=limits.a_max,
+            q_centre=robot.limits.q_centre,
+            angle_scale=robot.limits.angle_scale,
+        )
+        args = _kernels.StepArgs(
+            placements=_frozen(np.concatenate([chain.placements, chain.M_ee[None]])),
+            axes=chain.axes,
+            revolute=chain.revolute,
+            lim=_frozen(np.ascontiguousarray(rows, dtype=np.float64)),
+            fparams=_frozen(np.array(scalars, dtype=np.float64)),
+            iparams=_frozen(np.array(codes, dtype=np.int64)),
+            cols=chain.columns[params.cols],
+            W=params.W,  # validated, read-only float64
+        )
+        object.__setattr__(self, "limits", limits)
+        object.__setattr__(self, "args", args)
+        object.__setattr__(self, "_kernel_args", tuple(args))
+        object.__setattr__(self, "_whim_ascent", codes.null_mode == _kernels.NULL_GIVEN)
+
+    def with_params(self, params: IKParams) -> StepPlan:
+        """A plan for the same robot and limits with other parameters."""
+        return StepPlan(self.robot, params, self.limits)
+
+    def step(
+        self,
+        q: np.ndarray,
+        T_base_target: np.ndarray,
+        *,
+        dt: float | None = None,
+        dq_prev: np.ndarray | None = None,
+        bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> StepResult:
+        """One damped-least-squares IK step toward a target pose (eq. 21).
+
+        Computed by one compiled kernel (`_kernels.ik_step`): FK and the Jacobian of the
+        chain, the pose error, the damping measure and lambda, H(q), the 6 x 6 Cholesky
+        solve, the step box and, where joints leave it, the re-solve with those joints fixed
+        at its edge.
+
+        Args:
+            q: current joint vector (n,) [m, rad], float64; trusted.
+            T_base_target: target pose (4, 4) of the end effector in the base frame; trusted.
+            dt: tick period [s]: adds the velocity, acceleration and braking constraints.
+            dq_prev: the previous increment (n,), for the acceleration constraint.
+            bounds: the step box (lo, hi) if the caller already has it from `step_bounds`
+                with the same q, limits, dt and dq_prev (saves recomputing it).
+
+        Returns:
+            The next configuration and what the step saw.
+        """
+        H = _NOTHING
+        if self._whim_ascent and self.params.alpha != 0.0:  # H from the exact dJ/dq, in NumPy
+            H = null_space_objective(self.robot, q, None, self.params)
+        lo, hi = (_NOTHING, _NOTHING) if bounds is None else bounds
+        n = self.robot.n
+        q_next, dq, T, J = np.empty(n), np.empty(n), np.empty((4, 4)), np.empty((6, n))
+        lam, value, err_p, err_r, saturated = _kernels.ik_step(
+            q,
+            T_base_target,
+            self._kernel_args,
+            H,
+            -1.0 if dt is None else dt,
+            _NOTHING if dq_prev is None or dt is None else dq_prev,
+            lo,
+            hi,
+            q_next,
+            dq,
+            T,
+            J,
+        )
+        return StepResult(q_next, dq, lam, value, err_p, err_r, saturated, T, J)
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
 
 
 def damping_lambda(
@@ -260,10 +318,10 @@ def damping_lambda(
         return 0.0, math.nan
     if kind is DampingMeasure.CONSTANT:
         return params.constant_lambda, math.nan
-    p = _packed(params)
+    row0, row1 = _ROWS[params.rows]
     cols = _block_columns(np.asarray(is_revolute, dtype=bool), params.cols).astype(np.int64)
     J = np.ascontiguousarray(J_base, dtype=np.float64)
-    value = float(_kernels.block_measure(J, p.row0, p.row1, cols, p.damping, p.W))
+    value = float(_kernels.block_measure(J, row0, row1, cols, _DAMPING_CODE[kind], params.W))
     return float(measures.damping_factor(value, params.lambda_max, params.threshold)), value
 
 
@@ -345,11 +403,10 @@ def ik_step(
     limits: JointLimits | None = None,
     bounds: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> StepResult:
-    """One damped-least-squares IK step toward a target pose (eq. 21).
+    """One damped-least-squares IK step toward a target pose (eq. 21): `StepPlan.step`.
 
-    Computed by one compiled kernel (`_kernels.ik_step`): FK and the Jacobian of the chain,
-    the pose error, the damping measure and lambda, H(q), the 6 x 6 Cholesky solve, the step
-    box and, where joints leave it, the re-solve with those joints fixed at its edge.
+    Builds the plan for (robot, params, limits) on every call (about 10 µs): a loop builds
+    a :class:`StepPlan` once and calls its `step`.
 
     Args:
         robot: the robot.
@@ -365,32 +422,8 @@ def ik_step(
     Returns:
         The next configuration and what the step saw.
     """
-    limits = robot.limits if limits is None else limits
-    chain = robot.chain
-    static = params.__dict__.get("_static")
-    if static is None or static[0] is not chain or static[1] is not limits:
-        static = _static_args(robot, limits, params)
-    H = _NOTHING
-    if static[3] and params.alpha != 0.0:  # WHIM ascent: H from the exact dJ/dq, in NumPy
-        H = null_space_objective(robot, q, None, params)
-    lo, hi = (_NOTHING, _NOTHING) if bounds is None else bounds
-    n = robot.n
-    q_next, dq, T, J = np.empty(n), np.empty(n), np.empty((4, 4)), np.empty((6, n))
-    lam, value, err_p, err_r, saturated = _kernels.ik_step(
-        q,
-        T_base_target,
-        *static[2],
-        H,
-        -1.0 if dt is None else dt,
-        _NOTHING if dq_prev is None or dt is None else dq_prev,
-        lo,
-        hi,
-        q_next,
-        dq,
-        T,
-        J,
-    )
-    return StepResult(q_next, dq, lam, value, err_p, err_r, saturated, T, J)
+    plan = StepPlan(robot, params, limits)
+    return plan.step(q, T_base_target, dt=dt, dq_prev=dq_prev, bounds=bounds)
 
 
 class SolveResult(NamedTuple):
@@ -456,9 +489,8 @@ def solve(
         rng: random generator for restart seeds (seeded with 0 when None: deterministic).
     """
     params = SOLVE_PARAMS if params is None else params
-    polish = params.__dict__.get("_polish")
-    if polish is None:
-        polish = params.__dict__["_polish"] = params.with_changes(null_space=NullSpace.NONE)
+    plan = StepPlan(robot, params)
+    polish = plan.with_params(params.with_changes(null_space=NullSpace.NONE))
     q = np.clip(robot.check_q(q0, "q0"), robot.limits.q_min, robot.limits.q_max)
     T_base_target = np.asarray(T_base_target, dtype=float)
     if T_base_target.shape != (4, 4) or not np.all(np.isfinite(T_base_target)):
@@ -474,10 +506,10 @@ def solve(
         lams: list[float] = []
         hs: list[float] = []
         errs: list[float] = []
-        step_params = params
+        step_plan = plan
         r = None
         for _ in range(max_iterations):
-            r = ik_step(robot, q, T_base_target, step_params)
+            r = step_plan.step(q, T_base_target)
             total += 1
             lams.append(r.lam)
             hs.append(_harmonic_of(robot, r.J_base, params) if record_h else r.measure)
@@ -487,7 +519,7 @@ def solve(
                 r.error_position <= polish_factor * tol_position
                 and r.error_rotation <= polish_factor * tol_rotation
             ):
-                step_params = polish
+                step_plan = polish
             errs.append(r.error_position / tol_position + r.error_rotation / tol_rotation)
             q = r.q
             if len(errs) > stall_window and errs[-1] > 0.5 * errs[-1 - stall_window]:

@@ -47,10 +47,11 @@ class JointLimits:
 
     @functools.cached_property
     def packed(self) -> np.ndarray:
-        """(6, n) rows q_min, q_max, v_max, a_max, q_centre, angle_scale, for the kernels."""
-        return np.ascontiguousarray(
-            [self.q_min, self.q_max, self.v_max, self.a_max, self.q_centre, self.angle_scale]
-        )
+        """(6, n) rows in the order of `_kernels.LimitRows`, for the kernels; read-only."""
+        rows = {name: getattr(self, name) for name in _kernels.LimitRows._fields}
+        packed = np.ascontiguousarray(_kernels.LimitRows(**rows), dtype=np.float64)
+        packed.setflags(write=False)
+        return packed
 
     def shrunk(self, margin: np.ndarray | float) -> JointLimits:
         """Position limits moved inwards by `margin` [m or rad] on each side."""

@@ -39,7 +39,8 @@ class Kinematics(NamedTuple):
 
 
 class Chain(NamedTuple):
-    """The serial chain as flat arrays, for the compiled kernels (`_kernels.chain_kinematics`).
+    """The serial chain as flat read-only arrays, for the compiled kernels (`ik.StepPlan` packs
+    them into the step's arguments; `_kernels.chain_kinematics` takes them as they are).
 
     Attributes:
         placements: (n, 4, 4) placement of joint i in joint i-1's frame (the base for i = 0).
@@ -69,7 +70,7 @@ def _chain(model: pin.Model, ee_frame_id: int, is_revolute: np.ndarray) -> Chain
         axes[i] = S[3:] if is_revolute[i] else S[:3]
     frame = model.frames[ee_frame_id]
     revolute = np.ascontiguousarray(is_revolute, dtype=np.bool_)
-    return Chain(
+    chain = Chain(
         placements=np.ascontiguousarray(
             [model.jointPlacements[i].homogeneous for i in range(1, n + 1)]
         ),
@@ -83,6 +84,9 @@ def _chain(model: pin.Model, ee_frame_id: int, is_revolute: np.ndarray) -> Chain
             "all": np.arange(n, dtype=np.int64),
         },
     )
+    for a in (chain.placements, chain.axes, chain.revolute, chain.M_ee, *chain.columns.values()):
+        a.setflags(write=False)
+    return chain
 
 
 class Robot:

@@ -29,18 +29,34 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from cram_teleop.control.config import ControllerConfig
-from cram_teleop.core.ik import ik_step
+from cram_teleop.core.configurations import cram_configurations
+from cram_teleop.core.ik import StepPlan
 from cram_teleop.core.robot import Robot, load_robot
-from cram_teleop.research.scenarios import Scenario, SessionTrace, comparison_scenarios, run_session
+from cram_teleop.research.claims import FAR, ComparisonResult, evaluate_claims
+from cram_teleop.research.claims import fmt as _f
+from cram_teleop.research.claims import near_peak as _near_peak
+from cram_teleop.research.metrics import convergence_times, summarise, trace_arrays
+from cram_teleop.research.scenarios import Scenario, comparison_scenarios, run_session
 
-W_PAPER = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 10.0))
-"""The task ellipsoid of the paper's peg-in-hole example, eq. (19)."""
+
+def paper_weights() -> tuple[tuple[float, ...], ...]:
+    """The task ellipsoid W of the paper's peg-in-hole example, eq. (19), as rows: CRAM's
+    ``peg_in_hole`` task weights (`core.configurations`). Also the module attribute
+    `W_PAPER` (read on first use, not at import)."""
+    W = cram_configurations().weights("peg_in_hole").matrix
+    return tuple(tuple(float(v) for v in row) for row in W)
+
+
+def __getattr__(name: str) -> tuple[tuple[float, ...], ...]:
+    if name == "W_PAPER":
+        return paper_weights()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass(frozen=True)
@@ -52,10 +68,11 @@ class Method:
     key: str
 
 
-def damping_methods(W=W_PAPER) -> list[Method]:
+def damping_methods(W=None) -> list[Method]:
     """The damping choices compared: none, constant λ (two values), LCI, Δ, Δ_H and Δ_W,
-    all with λ_max = 0.02 and M₀ = 0.1 (the paper's values) and the paper's self-motion."""
-    w = [list(r) for r in W]
+    all with λ_max = 0.02 and M₀ = 0.1 (the paper's values) and the paper's self-motion;
+    W is the task ellipsoid (3, 3) of Δ_W, `paper_weights()` when None."""
+    w = [list(r) for r in (paper_weights() if W is None else W)]
     return [
         Method("none (λ = 0)", {"damping": "none", "W": w}, "none"),
         Method(
@@ -75,32 +92,15 @@ def damping_methods(W=W_PAPER) -> list[Method]:
     ]
 
 
-def null_space_methods(W=W_PAPER) -> list[Method]:
-    """Self-motion choices with Δ_H damping: the paper's eq. (23), WHIM ascent, none."""
-    w = [list(r) for r in W]
+def null_space_methods(W=None) -> list[Method]:
+    """Self-motion choices with Δ_H damping: the paper's eq. (23), WHIM ascent, none (W as
+    in `damping_methods`)."""
+    w = [list(r) for r in (paper_weights() if W is None else W)]
     return [
         Method("paper, eq. (23)", {"null_space": "paper", "W": w}, "ns_paper"),
         Method("WHIM ascent (∇Δ_W)", {"null_space": "whim_ascent", "W": w}, "ns_whim_ascent"),
         Method("none", {"null_space": "none", "W": w}, "ns_none"),
     ]
-
-
-# --- metrics -------------------------------------------------------------------------------
-
-
-def convergence_times(trace: SessionTrace, config: ControllerConfig) -> list[float | None]:
-    """Seconds from each target step to convergence, None when not within its window."""
-    steps = list(trace.steps)
-    out: list[float | None] = []
-    ok = (trace.error_position <= config.converged_position_m) & (
-        trace.error_rotation <= config.converged_rotation_rad
-    )
-    for i, ts in enumerate(steps):
-        end = steps[i + 1] if i + 1 < len(steps) else math.inf
-        window = (trace.t >= ts - 1e-9) & (trace.t < end - 1e-9)
-        hit = np.flatnonzero(window & ok)
-        out.append(float(trace.t[hit[0]] - ts) if hit.size else None)
-    return out
 
 
 IK_MAX_ITERATIONS = 1000
@@ -118,7 +118,7 @@ def ik_convergence(
 
     The paper's scheme without the controller's velocity, acceleration and end-effector
     speed limits: from the scenario's start (then from where the previous target left it),
-    `ik_step` with the configuration's damping and self-motion, task clamps of 5 cm and
+    the IK step with the configuration's damping and self-motion, task clamps of 5 cm and
     0.3 rad per iteration and the joint position limits, until the errors are within the
     convergence tolerances (None if not within `max_iterations`).
     """
@@ -126,13 +126,14 @@ def ik_convergence(
         max_linear_step=IK_STEP_CLAMP[0], max_angular_step=IK_STEP_CLAMP[1]
     )
     limits = config.joint_limits(robot)
+    plan = StepPlan(robot, params, limits)
     q = np.clip(np.asarray(scenario.q0, dtype=float), limits.q_min, limits.q_max)
     out: list[int | None] = []
     for step in scenario.targets:
         T = step.target.T_base_target
         done = None
         for i in range(max_iterations):
-            r = ik_step(robot, q, T, params, limits=limits)
+            r = plan.step(q, T)
             if (
                 r.error_position <= config.converged_position_m
                 and r.error_rotation <= config.converged_rotation_rad
@@ -142,73 +143,6 @@ def ik_convergence(
             q = r.q
         out.append(done)
     return out
-
-
-def trace_arrays(trace: SessionTrace) -> dict[str, np.ndarray]:
-    """The per-tick quantities the pooled metrics need."""
-    rev = trace.is_revolute
-    tracking = np.array([m == "TARGET" for m in trace.mode])
-    q = trace.q_command
-    margin = np.minimum(q - trace.q_min, trace.q_max - q)
-    return {
-        "speed": np.abs(trace.velocity_command[:, rev]).max(axis=1),
-        "ik_speed": trace.ik_speed,
-        "error": trace.error_position[tracking & ~np.isnan(trace.error_position)],
-        "damped": trace.lam > 0.0,
-        "whim": trace.measures["whim"],
-        "harmonic": trace.measures["harmonic_isotropy"],
-        "margin_revolute": margin[:, rev].min(axis=1),
-        "margin_prismatic": margin[:, ~rev].min(axis=1)
-        if (~rev).any()
-        else np.full(len(q), np.inf),
-    }
-
-
-def summarise(
-    arrays: Sequence[dict[str, np.ndarray]],
-    conv: Sequence[float | None],
-    ik_iterations: Sequence[int | None] = (),
-) -> dict:
-    """Pooled metrics of one or more runs (JSON-able; None where undefined)."""
-
-    def cat(key):
-        return np.concatenate([a[key] for a in arrays])
-
-    speed, ik, err = cat("speed"), cat("ik_speed"), cat("error")
-    whim = cat("whim")
-    ik = ik[~np.isnan(ik)]
-    done = [c for c in conv if c is not None]
-    mr, mp = cat("margin_revolute"), cat("margin_prismatic")
-
-    def f(x):
-        return None if x is None or not math.isfinite(x) else float(x)
-
-    return {
-        "ticks": int(speed.size),
-        "speed_peak": f(speed.max()),
-        "speed_p99": f(np.percentile(speed, 99)),
-        "ik_speed_peak": f(ik.max()) if ik.size else None,
-        "ik_speed_p99": f(np.percentile(ik, 99)) if ik.size else None,
-        "error_rms_m": f(np.sqrt(np.mean(err**2))) if err.size else None,
-        "error_max_m": f(err.max()) if err.size else None,
-        "steps": len(conv),
-        "converged": len(done),
-        "converge_median_s": f(float(np.median(done))) if done else None,
-        "converge_max_s": f(max(done)) if done else None,
-        "converge_times_s": [None if c is None else round(c, 4) for c in conv],
-        "ik_converged": sum(i is not None for i in ik_iterations),
-        "ik_iterations": list(ik_iterations),
-        "ik_iterations_median": f(float(np.median(ik_done)))
-        if (ik_done := [i for i in ik_iterations if i is not None])
-        else None,
-        "damped_share": f(float(np.mean(cat("damped")))),
-        "margin_revolute_rad": f(mr.min()),
-        "margin_prismatic_m": f(mp.min()),
-        "near_limit_share": f(float(np.mean(mr < math.radians(10.0)))),
-        "whim_mean": f(float(np.nanmean(whim))),
-        "whim_min": f(float(np.nanmin(whim))),
-        "harmonic_min": f(float(np.nanmin(cat("harmonic")))),
-    }
 
 
 # --- running -------------------------------------------------------------------------------
@@ -248,19 +182,6 @@ def _run_job(
     return key, scenario_name, trace_arrays(trace), extra, time.perf_counter() - started
 
 
-@dataclass
-class ComparisonResult:
-    """Metrics per method: `overall` (pooled) and `per_scenario`, for both comparisons."""
-
-    scenarios: list[Scenario]
-    damping: list[dict]
-    null_space: list[dict]
-    W: tuple
-    wall_s: float
-    duration_cut_s: float | None
-    claims: list[dict] = field(default_factory=list)
-
-
 def run_comparison(
     *,
     scenario_names: Sequence[str] | None = None,
@@ -269,7 +190,7 @@ def run_comparison(
     duration_s: float | None = None,
     workers: int = 2,
     progress: Callable[[int, int], None] | None = None,
-    W=W_PAPER,
+    W=None,
 ) -> ComparisonResult:
     """Run every method on every scenario and gather the metrics.
 
@@ -280,9 +201,11 @@ def run_comparison(
         duration_s: cut each scenario to this length (quick runs, tests).
         workers: processes (1: in this process).
         progress: called as progress(jobs done, jobs total).
-        W: the task ellipsoid of the default methods and of the report.
+        W: the task ellipsoid (3, 3) of the default methods and of the report;
+            `paper_weights()` when None.
     """
     started = time.perf_counter()
+    W = paper_weights() if W is None else W
     methods = list(damping_methods(W) if methods is None else methods)
     ns_methods = list(null_space_methods(W) if ns_methods is None else ns_methods)
     all_scen = _scenarios(duration_s)
@@ -359,144 +282,6 @@ def run_comparison(
     )
     result.claims = evaluate_claims(result)
     return result
-
-
-# --- the paper's claims --------------------------------------------------------------------
-
-
-def _near_peak(row: dict, near: Sequence[str]) -> float | None:
-    """The peak IK joint speed of a method over the near-singular scenarios."""
-    vals = [row["per_scenario"][n]["ik_speed_peak"] for n in near]
-    vals = [v for v in vals if v is not None]
-    return max(vals) if vals else None
-
-
-def _row(rows: list[dict], key: str) -> dict | None:
-    return next((r for r in rows if r["key"] == key), None)
-
-
-FAR = ("mid",)
-"""Scenarios that stay away from singularities (the others pass close to them)."""
-
-
-def evaluate_claims(result: ComparisonResult) -> list[dict]:
-    """The paper's three claims about Δ_H damping, judged on the numbers.
-
-    Rules (stated in the report):
-
-    1. lower peak velocity commands than the LCI and Δ: the peak IK joint speed pooled over
-       the near-singular scenarios is lower with Δ_H than with each of the two (by more
-       than 1 %; within 1 % counts as a tie, which does not confirm the claim);
-    2. damps only near singularities: with Δ_H, at most 5 % of the ticks of the
-       well-conditioned scenario are damped, more than 5 % of each near-singular one, and
-       no more than with the LCI away from singularities;
-    3. faster convergence than constant damping: against each constant λ, Δ_H converges
-       after more of the common steps faster than slower, and after no fewer steps.
-
-    Returns:
-        [{"claim", "holds" (True / False / None when it cannot be judged), "evidence"}].
-    """
-    d = result.damping
-    names = [s.name for s in result.scenarios]
-    far = [n for n in names if n in FAR]
-    near = [n for n in names if n not in FAR]
-    h, lci, iso = (_row(d, k) for k in ("harmonic_isotropy", "lci", "isotropy"))
-    consts = [r for r in d if r["key"].startswith("constant")]
-    claims = []
-
-    if not (h and lci and iso and near):
-        claims.append(
-            {
-                "claim": "Δ_H gives lower peak velocity commands than the LCI and Δ",
-                "holds": None,
-                "evidence": "needs the Δ_H, LCI and Δ runs on a near-singular scenario",
-            }
-        )
-    else:
-        hv, lv, iv = (_near_peak(r, near) for r in (h, lci, iso))
-        holds = None
-        if None not in (hv, lv, iv):
-            holds = bool(hv < 0.99 * lv and hv < 0.99 * iv)
-        per = "; ".join(
-            f"{n}: Δ_H {_f(h['per_scenario'][n]['ik_speed_peak'])}, LCI "
-            f"{_f(lci['per_scenario'][n]['ik_speed_peak'])}, Δ "
-            f"{_f(iso['per_scenario'][n]['ik_speed_peak'])}"
-            for n in near
-        )
-        hc, lc, ic = (r["overall"]["speed_peak"] for r in (h, lci, iso))
-        claims.append(
-            {
-                "claim": "Δ_H gives lower peak velocity commands than the LCI and Δ",
-                "holds": holds,
-                "evidence": f"peak IK joint speed near singularities [rad/s]: Δ_H {_f(hv)}, "
-                f"LCI {_f(lv)}, Δ {_f(iv)} ({per}); as commanded, after the controller's "
-                f"limits, over all scenarios: Δ_H {_f(hc)}, LCI {_f(lc)}, Δ {_f(ic)}",
-            }
-        )
-    if not (h and far and near):
-        claims.append(
-            {
-                "claim": "Δ_H damps only near singularities (selectivity)",
-                "holds": None,
-                "evidence": "needs the Δ_H run on the mid scenario and a near-singular one",
-            }
-        )
-    else:
-        share = {n: h["per_scenario"][n]["damped_share"] for n in names}
-        lci_far = lci["per_scenario"][far[0]]["damped_share"] if lci else None
-        holds = bool(
-            share[far[0]] <= 0.05
-            and all(share[n] > 0.05 for n in near)
-            and (lci_far is None or share[far[0]] <= lci_far)
-        )
-        others = [
-            f"{r['method']} {r['per_scenario'][far[0]]['damped_share'] * 100:.1f} %"
-            for r in d
-            if r["key"] in ("lci", "isotropy", "whim")
-        ]
-        claims.append(
-            {
-                "claim": "Δ_H damps only near singularities (selectivity)",
-                "holds": holds,
-                "evidence": "share of ticks with λ > 0 under Δ_H: "
-                + ", ".join(f"{n} {share[n] * 100:.1f} %" for n in names)
-                + (f"; on {far[0]} with {', '.join(others)}" if others else ""),
-            }
-        )
-    for where, key, unit in (
-        ("in the controller", "converge_times_s", "s"),
-        ("in the IK iteration alone", "ik_iterations", "iterations"),
-    ):
-        claim = f"Δ_H converges faster than constant damping ({where})"
-        if not (h and consts):
-            claims.append(
-                {"claim": claim, "holds": None, "evidence": "needs the Δ_H and constant-λ runs"}
-            )
-            continue
-        ht = h["overall"][key]
-        verdicts, parts = [], []
-        for c in consts:
-            ct = c["overall"][key]
-            both = [(a, b) for a, b in zip(ht, ct, strict=True) if a is not None and b is not None]
-            faster = sum(a < b for a, b in both)
-            slower = sum(a > b for a, b in both)
-            hn, cn = sum(a is not None for a in ht), sum(b is not None for b in ct)
-            verdicts.append(faster > slower and hn >= cn)
-            gain = [b - a for a, b in both]
-            parts.append(
-                f"against {c['method']}: faster after {faster}, slower after {slower} of "
-                f"{len(both)} steps both converged (mean gain "
-                f"{_f(float(np.mean(gain)) if gain else None)} {unit}), converged {hn} vs {cn}"
-                f" of {len(ht)} steps"
-            )
-        claims.append(
-            {"claim": claim, "holds": all(verdicts) if ht else None, "evidence": "; ".join(parts)}
-        )
-    return claims
-
-
-def _f(x, digits: int = 3) -> str:
-    return "—" if x is None else f"{x:.{digits}g}"
 
 
 # --- the report ----------------------------------------------------------------------------

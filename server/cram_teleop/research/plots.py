@@ -239,3 +239,28 @@ def plot_workspace(
         fig.colorbar(image, ax=axes[row, :].tolist(), shrink=0.8, label=f"{what} Δ_W")
     fig.suptitle(title)
     return _save(fig, path)
+
+
+def inspection_figure(results, path: str | Path, security_m: float = 0.005) -> Path:
+    """The inspection scenario (`research.inspection`): per point and variant, the least
+    clearance [mm] (with d_s) and the time to reach the point [s] (none: not reached)."""
+    points = list(dict.fromkeys(r.point for r in results))
+    variants = list(dict.fromkeys(r.variant for r in results))
+    fig, axes = _figure(1, 2, size=(11.0, 4.5))
+    width = 0.8 / max(len(variants), 1)
+    x = np.arange(len(points))
+    for k, v in enumerate(variants):
+        by = {r.point: r for r in results if r.variant == v}
+        clear = [by[p].min_clearance_m * 1e3 if p in by else np.nan for p in points]
+        time = [by[p].time_s if p in by else np.nan for p in points]
+        axes[0, 0].bar(x + k * width, clear, width, label=v)
+        axes[0, 1].bar(x + k * width, time, width, label=v)
+    axes[0, 0].axhline(security_m * 1e3, color="k", lw=0.8, ls="--", label="d_s")
+    axes[0, 0].set_ylabel("least clearance [mm]")
+    axes[0, 1].set_ylabel("time to reach [s] (no bar: not reached)")
+    for ax in axes[0]:
+        ax.set_xticks(x + 0.4 - width / 2, [p.removeprefix("inspection_") for p in points])
+        ax.tick_params(axis="x", rotation=30, labelsize=8)
+        ax.legend(fontsize=8)
+    fig.suptitle("Inspection scenario: HOME to every inspection point through the port")
+    return _save(fig, path)

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -41,16 +40,25 @@ from cram_teleop.control.config import ControllerConfig
 from cram_teleop.control.controller import Command, Controller, Status, TickInputs
 from cram_teleop.control.loop import ControlLoop
 from cram_teleop.core import measures
+from cram_teleop.core.collision import CollisionChecker
+from cram_teleop.core.configurations import cram_configurations
 from cram_teleop.core.drive_model import DriveModel
-from cram_teleop.core.ik import ik_step
+from cram_teleop.core.ik import StepPlan
 from cram_teleop.core.inputs import PoseTarget, parse_pose
 from cram_teleop.core.robot import Robot
 from cram_teleop.core.transforms import matrix_to_wxyz, wxyz_to_matrix
+from cram_teleop.research.trace import (
+    Scenario,
+    ScriptedTarget,
+    SessionTrace,
+    min_jerk,
+    wxyz_to_rotvec,
+    wxyz_to_rpy,
+)
+from cram_teleop.research.trace import slerp as _slerp
 
 __all__ = [
-    "CRAM_STRAIGHT",
     "GAMEPAD_WAYPOINTS",
-    "HOME",
     "MEASURE_NAMES",
     "Scenario",
     "ScriptedTarget",
@@ -69,153 +77,27 @@ __all__ = [
 MAX_PREROLL_S = 2.0
 """Longest wait for the controller to enable on the simulated drive [s]."""
 
-CRAM_STRAIGHT = (0.65,) + (0.0,) * 11
-"""The straight (singular) start pose of the paper's simulation [m, rad x 11]."""
-
-MEASURE_NAMES = ("yoshikawa", "lci", "isotropy", "hmmi", "harmonic_isotropy", "whim")
-
-
-@dataclass(frozen=True)
-class ScriptedTarget:
-    """A pose target submitted at time `t` [s] of the session."""
-
-    t: float
-    target: PoseTarget
+_NAMED = {"CRAM_STRAIGHT": "straight", "HOME": "research_home"}
+"""Module attributes read from CRAM's named configurations (`core.configurations`) when first
+used: `CRAM_STRAIGHT`, the straight (singular) start pose of the paper's simulation
+[m, rad x 11]; `HOME`, a well-conditioned configuration (Δ_H ≈ 0.65), the start of several
+scenarios."""
 
 
-@dataclass(frozen=True)
-class Scenario:
-    """A scripted session.
-
-    Attributes:
-        name: short identifier (file names, tables).
-        description: one line for the reports.
-        q0: start configuration (n,) [m, rad].
-        duration_s: simulated length [s].
-        targets: pose targets in time order.
-        steps: times [s] at which the target jumps (convergence is timed from each).
-    """
-
-    name: str
-    description: str
-    q0: tuple[float, ...]
-    duration_s: float
-    targets: tuple[ScriptedTarget, ...]
-    steps: tuple[float, ...] = ()
-
-    def shortened(self, duration_s: float) -> Scenario:
-        """The same scenario cut at `duration_s` (for quick runs and tests)."""
-        return Scenario(
-            self.name,
-            self.description,
-            self.q0,
-            min(duration_s, self.duration_s),
-            tuple(s for s in self.targets if s.t < duration_s),
-            tuple(t for t in self.steps if t < duration_s),
-        )
+def __getattr__(name: str) -> tuple[float, ...]:
+    if name in _NAMED:
+        return cram_configurations().q(_NAMED[name])
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-@dataclass
-class SessionTrace:
-    """Per-tick arrays of a session (simulated or read from a recording), N ticks.
-
-    Attributes:
-        name: scenario or file name.
-        t: tick times from the start (N,) [s].
-        q_command: commanded joints (N, n) [m, rad].
-        q_actual: the drive's joint positions (N, n) (simulation: after the tick's drive
-            step; recording: the measured state the controller had).
-        velocity_command: commanded joint velocities (N, n) [m/s, rad/s].
-        target_position: target (N, 3) [m], NaN where there is none.
-        target_wxyz: target orientation (N, 4), NaN where there is none.
-        ee_position: commanded end-effector position (N, 3) [m].
-        ee_wxyz: commanded end-effector orientation (N, 4).
-        actual_position: FK of `q_actual` (N, 3) [m], or None.
-        actual_wxyz: FK of `q_actual` (N, 4), or None.
-        measures: name -> (N,) for the `MEASURE_NAMES` (NaN on ticks without).
-        lam: damping factor λ used (N,) [m²].
-        error_position: |position error| (N,) [m], NaN when not tracking a target.
-        error_rotation: |orientation error| (N,) [rad], NaN when not tracking a target.
-        code: status code per tick.
-        mode: controller mode per tick.
-        ik_speed: largest revolute joint speed the unconstrained IK step (eq. 21) asked for
-            (N,) [rad/s] before the controller's limits, NaN when not probed.
-        q_min, q_max: joint limits (n,) [m, rad]; is_revolute: (n,) mask; dt: period [s].
-        steps: times of the target steps [s]; preroll_ticks: ticks run before t = 0 while
-            the controller waited for a steady drive (in a recording, not in the arrays).
-    """
-
-    name: str
-    t: np.ndarray
-    q_command: np.ndarray
-    q_actual: np.ndarray
-    velocity_command: np.ndarray
-    target_position: np.ndarray
-    target_wxyz: np.ndarray
-    ee_position: np.ndarray
-    ee_wxyz: np.ndarray
-    measures: dict[str, np.ndarray]
-    lam: np.ndarray
-    error_position: np.ndarray
-    error_rotation: np.ndarray
-    code: list[str]
-    mode: list[str]
-    ik_speed: np.ndarray
-    q_min: np.ndarray
-    q_max: np.ndarray
-    is_revolute: np.ndarray
-    dt: float
-    actual_position: np.ndarray | None = None
-    actual_wxyz: np.ndarray | None = None
-    steps: tuple[float, ...] = field(default=())
-    preroll_ticks: int = 0
-
-    def __len__(self) -> int:
-        return int(self.t.shape[0])
+MEASURE_NAMES = measures.Measures._fields
+"""The manipulability measures a trace carries (`core.measures.Measures`), in its order."""
 
 
 def pose_of(robot: Robot, q: Sequence[float]) -> PoseTarget:
     """The end-effector pose at q as a validated pose target."""
     T = robot.fk(np.asarray(q, dtype=float))
     return parse_pose(T[:3, 3], matrix_to_wxyz(T[:3, :3]))
-
-
-def min_jerk(s: np.ndarray | float) -> np.ndarray | float:
-    """Minimum-jerk profile 10 s³ - 15 s⁴ + 6 s⁵ of s in [0, 1] (clipped)."""
-    s = np.clip(s, 0.0, 1.0)
-    return s**3 * (10.0 - 15.0 * s + 6.0 * s * s)
-
-
-def _slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
-    d = float(q0 @ q1)
-    if d < 0.0:
-        q1, d = -q1, -d
-    if d > 0.9995:
-        q = q0 + s * (q1 - q0)
-        return q / np.linalg.norm(q)
-    theta = math.acos(d)
-    return (math.sin((1 - s) * theta) * q0 + math.sin(s * theta) * q1) / math.sin(theta)
-
-
-def wxyz_to_rotvec(wxyz: np.ndarray) -> np.ndarray:
-    """Rotation vectors (..., 3) [rad] (the log map, angle in [0, π]) of quaternions (..., 4)."""
-    wxyz = np.asarray(wxyz, dtype=float)
-    sign = np.where(wxyz[..., :1] < 0.0, -1.0, 1.0)
-    w, v = wxyz[..., 0] * sign[..., 0], wxyz[..., 1:] * sign
-    n = np.linalg.norm(v, axis=-1)
-    angle = 2.0 * np.arctan2(n, w)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        scale = np.where(n > 1e-12, angle / np.where(n > 1e-12, n, 1.0), 2.0)
-    return v * scale[..., None]
-
-
-def wxyz_to_rpy(wxyz: np.ndarray) -> np.ndarray:
-    """Roll, pitch, yaw (..., 3) [rad] of quaternions (..., 4), R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    w, x, y, z = (wxyz[..., i] for i in range(4))
-    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.stack([roll, pitch, yaw], axis=-1)
 
 
 # --- the runner ----------------------------------------------------------------------------
@@ -261,6 +143,7 @@ def run_session(
     actual_pose: bool = True,
     progress: Callable[[int], None] | None = None,
     progress_every: int = 500,
+    checker: CollisionChecker | None = None,
 ) -> SessionTrace:
     """Run `scenario` through the control loop and the simulated drive in simulated time.
 
@@ -275,12 +158,13 @@ def run_session(
         actual_pose: compute the FK of the drive's positions (`actual_position`).
         progress: called with the number of ticks done since the previous call.
         progress_every: ticks between `progress` calls.
+        checker: an environment's pairs: the controller runs in it (`control.space`).
 
     Returns:
         The per-tick trace.
     """
     q0 = np.asarray(scenario.q0, dtype=float)
-    controller = Controller(robot, config, q0)
+    controller = Controller(robot, config, q0, checker=checker)
     clock = _SimClock()
     loop = ControlLoop(controller, _NullSink(), clock=clock, status_every=1)
     collect = _Collector()
@@ -297,6 +181,7 @@ def run_session(
             notes={"scenario": scenario.name, "description": scenario.description},
             clock=clock,
             block_when_full=True,
+            status_every=1,  # offline: every tick's status, for the figures
         ).start()
         loop.add_tick_hook(recorder.on_tick)
     drive = DriveModel(robot.limits, q0, time_constant_s=drive_time_constant_s)
@@ -404,7 +289,7 @@ def _probe_ik(robot: Robot, config: ControllerConfig, trace: SessionTrace, q0) -
     """
     params = config.tick_params()
     limits = config.joint_limits(robot)
-    probe = robot.copy()
+    plan = StepPlan(robot.copy(), params, limits)
     rev = robot.is_revolute
     out = np.full(len(trace), np.nan)
     q_prev = np.clip(q0, limits.q_min, limits.q_max)
@@ -418,7 +303,7 @@ def _probe_ik(robot: Robot, config: ControllerConfig, trace: SessionTrace, q0) -
                 T[:3, :3] = wxyz_to_matrix(trace.target_wxyz[k])
                 T[:3, 3] = trace.target_position[k]
                 T_cache[key] = T
-            r = ik_step(probe, q_prev, T, params, limits=limits)
+            r = plan.step(q_prev, T)
             out[k] = float(np.max(np.abs(r.dq[rev]))) / trace.dt
         q_prev = trace.q_command[k]
     return out
@@ -441,9 +326,6 @@ def block_measures(robot: Robot, q: np.ndarray, W: np.ndarray | None = None) -> 
 
 
 # --- scripted sessions ---------------------------------------------------------------------
-
-HOME = (0.65, 0.51, -0.54, -0.3, 0.67, -0.84, 0.74, -0.89, 0.01, -0.54, -0.3, 0.34)
-"""A well-conditioned CRAM configuration (Δ_H ≈ 0.65), the start of several scenarios."""
 
 GAMEPAD_RATE_HZ = 50.0
 """How often the scripted gamepad sends the desired pose [Hz]."""
@@ -498,7 +380,8 @@ def gamepad_session(robot: Robot, duration_s: float | None = None) -> Scenario:
         robot: CRAM (the start orientation is its FK at the straight pose).
         duration_s: cut the session short (tests); default the whole script.
     """
-    T0 = robot.fk(np.asarray(CRAM_STRAIGHT, dtype=float))
+    straight = cram_configurations().q("straight")
+    T0 = robot.fk(np.asarray(straight, dtype=float))
     q_start = matrix_to_wxyz(T0[:3, :3])
     knots = []  # (t_start, t_end, p0, p1, q0, q1)
     t = 0.0
@@ -525,7 +408,7 @@ def gamepad_session(robot: Robot, duration_s: float | None = None) -> Scenario:
     return Scenario(
         "gamepad",
         "gamepad-like sweep of the workspace from the straight singular pose (Fig. 6)",
-        CRAM_STRAIGHT,
+        straight,
         total,
         tuple(targets),
     )
@@ -541,7 +424,8 @@ def comparison_scenarios(robot: Robot) -> list[Scenario]:
     docs/damping-comparison.md): one away from singularities and three that pass close to
     them, by straightening, folding and reaching the workspace boundary.
     """
-    home = np.asarray(HOME, dtype=float)
+    q_home = cram_configurations().q("research_home")  # `HOME` of this module
+    home = np.asarray(q_home, dtype=float)
     rng = np.random.default_rng(3)
     mid = [
         pose_of(robot, home + np.r_[0.0, rng.uniform(-0.25, 0.25, robot.n - 1)]) for _ in range(3)
@@ -564,7 +448,7 @@ def comparison_scenarios(robot: Robot) -> list[Scenario]:
         Scenario(
             "mid",
             "three steps between well-conditioned poses around HOME (away from singularities)",
-            HOME,
+            q_home,
             6.0,
             steps((0.2, mid[0]), (2.2, mid[1]), (4.2, mid[2])),
         ),
@@ -592,7 +476,7 @@ def comparison_scenarios(robot: Robot) -> list[Scenario]:
         Scenario(
             "boundary",
             "sideways to the reach, 0.15 m beyond it, along it, and back inside",
-            HOME,
+            q_home,
             8.0,
             steps(
                 (0.2, lateral),
@@ -613,10 +497,12 @@ def comparison_scenarios(robot: Robot) -> list[Scenario]:
 def trace_from_recording(recording, robot: Robot | None = None) -> SessionTrace:
     """A `SessionTrace` of a recorded session (`adapters.recorder.Recording`).
 
-    `q_actual` is the measured state the controller had at each tick (NaN before the drive
-    reported); with `robot`, `actual_position` / `actual_wxyz` are its forward kinematics.
+    One row per tick with a recorded status (every tick of a simulated session; a live
+    format-3 file has one every few ticks). `q_actual` is the measured state the controller
+    had at each tick (NaN before the drive reported); with `robot`, `actual_position` /
+    `actual_wxyz` are its forward kinematics.
     """
-    ticks = recording.ticks
+    ticks = [t for t in recording.ticks if t.status is not None]  # format 3: not on all
     info = recording.session.get("robot", {})
     n = int(info.get("n") or len(ticks[0].status["q_command"]))
     N = len(ticks)

@@ -11,6 +11,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Annotated
 
 from fastapi import Depends, Header, HTTPException
@@ -19,9 +20,10 @@ from starlette.requests import HTTPConnection
 from cram_teleop.adapters.api.models import CLIENT_ID_PATTERN, StateOut, json_safe
 from cram_teleop.adapters.api.security import OriginPolicy
 from cram_teleop.control.lease import ControlLease
-from cram_teleop.control.ports import ControllerPort
+from cram_teleop.control.ports import CONTROLLER_TIMEOUT_S, ControllerPort
+from cram_teleop.core.robot import Robot
 
-FRESH_S = 0.5
+FRESH_S = CONTROLLER_TIMEOUT_S
 """A status older than this [s] means the controller is not running (or not reachable)."""
 DEFAULT_CLIENT_ID = "api"
 
@@ -60,6 +62,8 @@ class ApiContext:
         origins: the WebSocket Origin allow-list.
         viser_url: the 3D scene, or None when headless.
         clock: monotonic clock [s] (the lease's time base).
+        robot: the robot (a new environment is checked against its configuration).
+        urdf_path: the robot's URDF with its collision geometry (None: CRAM's).
     """
 
     client: ControllerPort
@@ -71,6 +75,8 @@ class ApiContext:
     origins: OriginPolicy
     viser_url: str | None = None
     clock: Callable[[], float] = time.monotonic
+    robot: Robot | None = None
+    urdf_path: Path | None = None
     status_clock: StatusClock = field(init=False)
 
     def __post_init__(self) -> None:
@@ -102,6 +108,19 @@ class ApiContext:
             raise HTTPException(
                 status_code=503,
                 detail="no status from the controller yet: is the controller process running?",
+            )
+        return s
+
+    def require_connected(self) -> dict:
+        """The newest status of a running controller, or a 503 saying it is gone."""
+        s = self.require_status()
+        if s.get("controller_connected") is False:
+            age = self.status_clock.age()
+            since = "" if age is None else f" (no status for {age:.1f} s)"
+            raise HTTPException(
+                status_code=503,
+                detail=f"the controller is gone{since}: it is restarting or not running; "
+                "it comes back stopped and needs POST /api/v1/enable",
             )
         return s
 
@@ -147,8 +166,9 @@ ClientId = Annotated[str, Depends(client_id)]
 
 
 def require_enabled(ctx: ApiContext) -> dict:
-    """The status, or a 409 when the controller would drop motion (stopped, drive lost)."""
-    s = ctx.require_status()
+    """The status, or a 409 when the controller would drop motion (stopped, drive lost), or
+    a 503 when it is gone."""
+    s = ctx.require_connected()
     if not s.get("enabled", False):
         code = s.get("code")
         raise HTTPException(

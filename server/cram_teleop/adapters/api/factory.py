@@ -13,6 +13,7 @@ from cram_teleop.adapters.api import (
     errors,
     routes_config,
     routes_control,
+    routes_environment,
     routes_health,
     routes_jog,
     routes_lease,
@@ -56,6 +57,7 @@ def create_app(
     api_port: int = 8000,
     clock: Callable[[], float] = time.monotonic,
     validate_config: bool = True,
+    urdf_path: Path | None = None,
 ) -> FastAPI:
     """Build the API application.
 
@@ -71,6 +73,8 @@ def create_app(
         api_port: its port.
         clock: monotonic clock [s] shared with the lease.
         validate_config: pre-check config patches against the robot's drive limits.
+        urdf_path: the robot's URDF with its collision geometry (CRAM's when None), for the
+            check of a new environment against the current configuration.
 
     Returns:
         The FastAPI app; the API is under /api/v1, OpenAPI at /openapi.json and /docs.
@@ -87,6 +91,8 @@ def create_app(
         origins=OriginPolicy(host, api_port, viser_url, allowed_origins),
         viser_url=viser_url,
         clock=clock,
+        robot=robot,
+        urdf_path=urdf_path,
     )
     client.add_status_listener(ctx.status_clock)
     app = FastAPI(
@@ -99,7 +105,12 @@ def create_app(
     )
     app.state.cram = ctx
     errors.install(app)
-    app.add_middleware(BodyGuardMiddleware, max_bytes=MAX_BODY_BYTES)
+    env_path = API_PREFIX + routes_environment.PATH
+    app.add_middleware(
+        BodyGuardMiddleware,
+        max_bytes=MAX_BODY_BYTES,
+        path_limits={env_path: routes_environment.MAX_URDF_BYTES},
+    )
     app.include_router(routes_health.router, prefix=API_PREFIX)
     protected = [Depends(require_token)]
     for module in (
@@ -109,6 +120,7 @@ def create_app(
         routes_control,
         routes_config,
         routes_lease,
+        routes_environment,
     ):
         app.include_router(module.router, prefix=API_PREFIX, dependencies=protected)
     app.include_router(stream.router, prefix=API_PREFIX)  # checks its token in the handshake

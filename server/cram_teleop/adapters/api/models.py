@@ -8,14 +8,31 @@ metres, radians, seconds; poses are in the base frame {1}; quaternions are `wxyz
 
 from __future__ import annotations
 
-import math
+import keyword
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    create_model,
+    field_validator,
+)
 
-from cram_teleop.control.controller import Mode, StatusCode
-from cram_teleop.core.ik import DampingMeasure, NullSpace
+from cram_teleop.adapters.api.config_model import (  # generated from the table of tunables
+    ConfigOut as ConfigOut,
+)
+from cram_teleop.adapters.api.config_model import (
+    ConfigPatch as ConfigPatch,
+)
+from cram_teleop.control.loop import LOOP
+from cram_teleop.control.status import POSE, Mode, Shape, StatusCode, WireField, status_wire
+from cram_teleop.control.status_view import status_view_fields
 from cram_teleop.core.inputs import MAX_JOG_DURATION_S, MAX_POSITION_M
+from cram_teleop.core.jsonsafe import json_safe as json_safe  # the routes import it from here
 from cram_teleop.core.transforms import QUAT_UNIT_TOLERANCE, normalize_wxyz
 
 MAX_LINEAR_SPEED = 10.0  # [m/s] sanity bound of a jog request (the controller limits it further)
@@ -55,7 +72,16 @@ StreamJogDuration = Annotated[
 ]
 Positive = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
-JointIndex = Annotated[str, StringConstraints(pattern=r"^[0-9]{1,3}$")]
+
+
+def _joint_index(key: str) -> str:
+    if not (key.isascii() and key.isdigit() and len(key) <= 3):
+        raise ValueError(f"joint index {key!r}: expected a 0-based joint number such as '0'")
+    return key
+
+
+JointIndex = Annotated[str, AfterValidator(_joint_index)]
+"""A joint's 0-based index as an object key: digits only ("-1" or "x" is refused)."""
 CLIENT_ID_PATTERN = r"^[A-Za-z0-9_.:@-]{1,64}$"
 
 
@@ -102,7 +128,30 @@ class Pose(Strict):
         return {"position": list(self.position), "wxyz": list(self.wxyz)}
 
 
-class TwistJogIn(Strict):
+class _TwistJson:
+    """The twist in the controller port's form (a request body's and a stream message's)."""
+
+    def to_json(self, duration: float | None = None) -> dict:
+        """`duration` overrides the jog's own hold [s]."""
+        return {
+            "linear": list(self.linear),
+            "angular": list(self.angular),
+            "frame": self.frame,
+            "duration": self.duration if duration is None else duration,
+        }
+
+
+class _JointsJson:
+    """The joint jog in the controller port's form (a request body's and a stream message's)."""
+
+    def to_json(self, duration: float | None = None) -> dict:
+        """`duration` overrides the jog's own hold [s]."""
+        velocity = self.velocity
+        v: Any = dict(velocity) if isinstance(velocity, dict) else list(velocity)
+        return {"velocity": v, "duration": self.duration if duration is None else duration}
+
+
+class TwistJogIn(_TwistJson, Strict):
     """A hold-to-run Cartesian velocity; the controller bounds it by the EE speed limits."""
 
     linear: Annotated[list[LinearSpeed], Field(min_length=3, max_length=3, description="[m/s]")] = [
@@ -118,22 +167,30 @@ class TwistJogIn(Strict):
     )
     duration: JogDuration = 0.1
 
-    def to_json(self, duration: float | None = None) -> dict:
-        return {
-            "linear": list(self.linear),
-            "angular": list(self.angular),
-            "frame": self.frame,
-            "duration": self.duration if duration is None else duration,
-        }
+
+def _velocity_form(value: Any) -> str | None:
+    if isinstance(value, list):
+        return "list"
+    if isinstance(value, dict):
+        return "object"
+    return None
 
 
-JointVelocities = (
-    Annotated[list[JointSpeed], Field(min_length=1, max_length=64)]
-    | Annotated[dict[JointIndex, JointSpeed], Field(min_length=1, max_length=64)]
-)
+# The form is chosen by the JSON type, so an error names what is wrong with the form given
+# (not both forms' errors, as a plain union reports them).
+JointVelocities = Annotated[
+    Annotated[list[JointSpeed], Field(min_length=1, max_length=64), Tag("list")]
+    | Annotated[dict[JointIndex, JointSpeed], Field(min_length=1, max_length=64), Tag("object")],
+    Discriminator(
+        _velocity_form,
+        custom_error_type="joint_velocities",
+        custom_error_message="expected a list of velocities, one per joint, or an object "
+        '{"<joint index>": velocity}',
+    ),
+]
 
 
-class JointJogIn(Strict):
+class JointJogIn(_JointsJson, Strict):
     """A hold-to-run joint velocity: one value per joint, or {"<0-based index>": value}."""
 
     velocity: JointVelocities = Field(
@@ -142,146 +199,78 @@ class JointJogIn(Strict):
     )
     duration: JogDuration = 0.1
 
-    def to_json(self, duration: float | None = None) -> dict:
-        v: Any = dict(self.velocity) if isinstance(self.velocity, dict) else list(self.velocity)
-        return {"velocity": v, "duration": self.duration if duration is None else duration}
-
-
-# --- configuration ------------------------------------------------------------------------
-
-
-class ConfigPatch(Strict):
-    """A partial configuration; absent or null fields stay as they are. Validated as a whole."""
-
-    rate_hz: Annotated[float, Field(ge=50.0, le=1000.0, allow_inf_nan=False)] | None = Field(
-        None, description="control loop rate [Hz], 50..1000"
-    )
-    lambda_max: NonNegative | None = Field(None, description="maximum damping factor [m^2]")
-    threshold: Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)] | None = Field(
-        None, description="H_0: damping starts below this measure value, in (0, 1]"
-    )
-    damping: Annotated[DampingMeasure, Field(strict=False)] | None = Field(
-        None, description="measure that drives the damping"
-    )
-    constant_lambda: NonNegative | None = Field(
-        None, description="damping with damping='constant' [m^2]"
-    )
-    alpha: NonNegative | None = Field(None, description="null-space gain, a rate [1/s]")
-    null_space: Annotated[NullSpace, Field(strict=False)] | None = Field(
-        None, description="form of the null-space term H(q)"
-    )
-    dead_zone: NonNegative | None = Field(
-        None, description="no self-motion while every scaled |q| is below this [rad]"
-    )
-    W: (
-        Annotated[list[NonNegative], Field(min_length=3, max_length=3)]
-        | Annotated[
-            list[Annotated[list[Finite], Field(min_length=3, max_length=3)]],
-            Field(min_length=3, max_length=3),
-        ]
-        | None
-    ) = Field(None, description="WHIM task weights: 3 diagonal weights or a 3x3 PSD matrix")
-    v_max: Annotated[list[Positive], Field(min_length=1, max_length=64)] | None = Field(
-        None, description="per-joint velocity limits [m/s, rad/s], at most the drive's"
-    )
-    a_max: Annotated[list[Positive], Field(min_length=1, max_length=64)] | None = Field(
-        None, description="per-joint acceleration limits [m/s^2, rad/s^2], at most the drive's"
-    )
-    margin_revolute: NonNegative | None = Field(None, description="limit margin [rad]")
-    margin_prismatic: NonNegative | None = Field(None, description="limit margin [m]")
-    ee_speed_max: Positive | None = Field(None, description="EE linear speed limit [m/s]")
-    ee_angular_speed_max: Positive | None = Field(
-        None, description="EE angular speed limit [rad/s]"
-    )
-    jog_timeout_s: Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)] | None = Field(
-        None, description="hold-to-run timeout of a jog [s]"
-    )
-    drive_timeout_s: Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)] | None = Field(
-        None, description="drive silence that counts as drive lost [s]"
-    )
-    converged_position_m: Positive | None = Field(None, description="reached when below [m]")
-    converged_rotation_rad: Positive | None = Field(None, description="reached when below [rad]")
-
-    def to_patch(self) -> dict:
-        """The fields that were given (not null), as the controller's patch dict."""
-        return self.model_dump(mode="json", exclude_none=True)
-
-
-class ConfigOut(Out):
-    """The controller configuration, flat (the same keys PATCH /config takes)."""
-
-    rate_hz: float = Field(description="[Hz]")
-    lambda_max: float = Field(description="[m^2]")
-    threshold: float = Field(description="H_0")
-    damping: str
-    constant_lambda: float = Field(description="[m^2]")
-    alpha: float = Field(description="null-space gain [1/s]")
-    null_space: str
-    dead_zone: float = Field(description="[rad]")
-    W: list[list[float]] = Field(description="3x3 WHIM weights")
-    v_max: list[float] = Field(description="[m/s, rad/s]")
-    a_max: list[float] = Field(description="[m/s^2, rad/s^2]")
-    margin_revolute: float = Field(description="[rad]")
-    margin_prismatic: float = Field(description="[m]")
-    ee_speed_max: float = Field(description="[m/s]")
-    ee_angular_speed_max: float = Field(description="[rad/s]")
-    jog_timeout_s: float = Field(description="[s]")
-    drive_timeout_s: float = Field(description="[s]")
-    converged_position_m: float = Field(description="[m]")
-    converged_rotation_rad: float = Field(description="[rad]")
-
-    @classmethod
-    def from_controller(cls, config: dict) -> ConfigOut:
-        """From `ControllerConfig.to_json()` (IK parameters nested under "ik")."""
-        flat = {k: v for k, v in config.items() if k != "ik"}
-        flat.update(config.get("ik") or {})
-        return cls.model_validate(json_safe(flat))
-
 
 # --- state --------------------------------------------------------------------------------
 
 
-class PoseOut(Out):
-    position: list[float] = Field(description="[m], base frame {1}")
-    wxyz: list[float] = Field(description="unit quaternion (w, x, y, z)")
+WebStatusCode = StatusCode
+"""The controller's codes; `StatusCode.CONTROLLER_LOST` is the web process's own, shown while
+no status comes from the controller."""
 
 
-class LoopOut(Out):
-    rate_hz: float | None = Field(None, description="achieved loop rate [Hz]")
-    period_error_p99_s: float | None = Field(None, description="p99 period error [s]")
-    overruns: int | None = Field(None, description="ticks longer than the period")
-    rate_setpoint_hz: float | None = Field(None, description="configured rate [Hz]")
+def _annotation(json: Any, nullable: bool) -> Any:
+    """The pydantic type of a `WireField` type (a `Shape` becomes a model of its own)."""
+    t = _model_of(json) if isinstance(json, Shape) else json
+    return t | None if nullable else t
 
 
-class StateOut(Out):
-    """The controller's newest status, as seen by the web process."""
+def _field(f: WireField) -> tuple[str, tuple[Any, Any]]:
+    """(Python name, (annotation, FieldInfo)) of one key; a keyword key gets a ``_``."""
+    name = f"{f.key}_" if keyword.iskeyword(f.key) else f.key
+    kwargs: dict[str, Any] = {"description": f.description or None}
+    if name != f.key:
+        kwargs["alias"] = f.key
+    if f.default:
+        kwargs["default"] = f.default[0]
+    elif f.default_factory is not None:
+        kwargs["default_factory"] = f.default_factory
+    return name, (_annotation(f.json, f.nullable), Field(**kwargs))
 
-    tick: int = Field(description="controller tick count")
-    time: float = Field(description="controller clock [s] (monotonic, its own epoch)")
-    code: StatusCode = Field(description="status code, e.g. TRACKING, CONVERGED, ESTOP")
-    mode: Mode = Field(description="what drives the arm, e.g. TARGET, TWIST_JOG, STOPPED")
-    source: str = Field(description="client id of the last motion input")
-    q_command: list[float] = Field(description="commanded joint positions [m, rad]")
-    q_measured: list[float] | None = Field(description="measured joint positions [m, rad]")
-    ee: PoseOut = Field(description="commanded end-effector pose")
-    target: PoseOut | None = Field(description="the pose target being tracked, if any")
-    measures: dict[str, float | None] | None = Field(
-        description="manipulability measures: yoshikawa, lci, isotropy, hmmi, "
-        "harmonic_isotropy, whim"
-    )
-    lambda_: float | None = Field(alias="lambda", description="damping factor [m^2]")
-    error_position: float | None = Field(description="target position error [m]")
-    error_rotation: float | None = Field(description="target orientation error [rad]")
-    drive_connected: bool
-    enabled: bool
-    stop_latched: bool
-    rejected: int = Field(description="inputs rejected so far")
-    last_rejection: str
-    config_version: int
-    loop: LoopOut | None = None
+
+_MODELS: dict[tuple[str, Shape], type[Out]] = {}
+
+
+def _model_of(shape: Shape, name: str | None = None, doc: str | None = None) -> type[Out]:
+    """The response model of a `Shape` (named ``<Shape>Out`` by default), built once."""
+    name = name or f"{shape.name}Out"
+    if (name, shape) not in _MODELS:
+        fields = dict(_field(f) for f in shape.fields)
+        _MODELS[name, shape] = create_model(name, __base__=Out, __doc__=doc, **fields)
+    return _MODELS[name, shape]
+
+
+PoseOut = _model_of(POSE)
+
+
+def status_model(fields: tuple[WireField, ...], name: str = "StatusOut") -> type[Out]:
+    """The response model of a status's JSON form (`status_wire`): one field per key."""
+    doc = "The controller's status: one field per key of `Status.to_json`, derived from it."
+    return _model_of(Shape(name, fields), name, doc)
+
+
+StatusOut = status_model(status_wire())
+
+
+LoopOut = _model_of(LOOP)
+"""The control loop's statistics (`cram_teleop.control.loop.LOOP`, derived from `LoopStats`)."""
+
+
+class StateOut(status_model(status_view_fields(), "WebStatusOut")):
+    """The controller's newest status, as seen by the web process: the keys of the status and
+    those the web process's port adds (`status_view_fields`), then the API's own."""
+
     age_s: float | None = Field(None, description="time since the web process received it [s]")
     fresh: bool = Field(False, description="received within the last 0.5 s")
     lease_holder: str | None = Field(None, description="who holds the control lease")
+
+
+def parse_status(status: dict) -> StatusOut | None:
+    """A status dict from the controller as the typed `StatusOut`, or None when it does not
+    validate (a controller of another version)."""
+    try:
+        return StatusOut.model_validate(status)
+    except ValueError:  # pydantic's ValidationError
+        return None
 
 
 class HealthOut(Out):
@@ -306,7 +295,16 @@ class TargetResult(Out):
     accepted: bool = True
     target: PoseOut
     reached: bool | None = Field(description="converged on this target (null without wait)")
-    reason: Literal["converged", "timeout", "stopped", "drive_lost", "superseded", "not_waited"]
+    reason: Literal[
+        "converged",
+        "unreachable",
+        "blocked",
+        "timeout",
+        "stopped",
+        "drive_lost",
+        "superseded",
+        "not_waited",
+    ]
     code: StatusCode | None
     error_position: float | None = Field(description="final position error [m]")
     error_rotation: float | None = Field(description="final orientation error [rad]")
@@ -321,10 +319,15 @@ class Accepted(Out):
 class ControlOut(Out):
     """The controller's state after POST /stop or /enable."""
 
-    code: StatusCode | None
+    code: WebStatusCode | None
     mode: Mode | None
     stop_latched: bool
     enabled: bool
+    controller_connected: bool = Field(
+        True,
+        description="false: the controller is gone; a stop is then what it starts in (a "
+        "restarted controller starts stopped, and the stop is sent again when it is back)",
+    )
 
 
 class LeaseOut(Out):
@@ -357,7 +360,7 @@ class HeartbeatMsg(Strict):
     type: Literal["heartbeat"]
 
 
-class TwistMsg(Strict):
+class TwistMsg(_TwistJson, Strict):
     type: Literal["twist"]
     linear: Annotated[list[LinearSpeed], Field(min_length=3, max_length=3)] = [0.0, 0.0, 0.0]
     angular: Annotated[list[AngularSpeed], Field(min_length=3, max_length=3)] = [0.0, 0.0, 0.0]
@@ -367,16 +370,8 @@ class TwistMsg(Strict):
     def is_zero(self) -> bool:
         return not any(self.linear) and not any(self.angular)
 
-    def to_json(self, duration: float | None = None) -> dict:
-        return {
-            "linear": list(self.linear),
-            "angular": list(self.angular),
-            "frame": self.frame,
-            "duration": self.duration if duration is None else duration,
-        }
 
-
-class JointsMsg(Strict):
+class JointsMsg(_JointsJson, Strict):
     type: Literal["joints"]
     velocity: JointVelocities
     duration: StreamJogDuration = STREAM_JOG_DURATION_S
@@ -384,10 +379,6 @@ class JointsMsg(Strict):
     def is_zero(self) -> bool:
         values = self.velocity.values() if isinstance(self.velocity, dict) else self.velocity
         return not any(values)
-
-    def to_json(self, duration: float | None = None) -> dict:
-        v: Any = dict(self.velocity) if isinstance(self.velocity, dict) else list(self.velocity)
-        return {"velocity": v, "duration": self.duration if duration is None else duration}
 
 
 class StopMsg(Strict):
@@ -405,7 +396,8 @@ _RESPONSES: dict[int, dict[str, Any]] = {
     400: {"model": ErrorOut, "description": "unreadable request (e.g. a bad Content-Length)"},
     401: {"model": ErrorOut, "description": "missing or invalid bearer token"},
     409: {"model": ErrorOut, "description": "another client holds the lease (holder named)"},
-    413: {"model": ErrorOut, "description": "request body over 64 KiB"},
+    413: {"model": ErrorOut, "description": "request body over 64 KiB (1 MiB: an environment)"},
+    415: {"model": ErrorOut, "description": "a body of a media type the endpoint does not read"},
     422: {"model": ValidationErrorOut, "description": "invalid input; each issue names its field"},
     503: {"model": ErrorOut, "description": "the controller is not reachable"},
     504: {"model": ErrorOut, "description": "the controller did not confirm in time"},
@@ -415,17 +407,3 @@ _RESPONSES: dict[int, dict[str, Any]] = {
 def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
     """OpenAPI `responses` for these error status codes."""
     return {code: _RESPONSES[code] for code in codes}
-
-
-# --- helpers ------------------------------------------------------------------------------
-
-
-def json_safe(obj: Any) -> Any:
-    """A copy with every non-finite float replaced by None (JSON has no NaN)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [json_safe(v) for v in obj]
-    return obj

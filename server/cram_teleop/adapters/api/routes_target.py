@@ -10,13 +10,18 @@ from fastapi import APIRouter, Query, Response
 from fastapi.concurrency import run_in_threadpool
 
 from cram_teleop.adapters.api.deps import ClientId, Ctx, require_enabled
-from cram_teleop.adapters.api.models import Pose, TargetResult, json_safe, responses
+from cram_teleop.adapters.api.models import (
+    Pose,
+    StatusOut,
+    TargetResult,
+    json_safe,
+    parse_status,
+    responses,
+)
+from cram_teleop.control.status import Activity, Condition
 
 MAX_WAIT_S = 30.0
 POSE_MATCH_TOL = 1e-9  # the controller re-normalises the quaternion: allow a few ulps
-TOLERANCE_QUERY_TIMEOUT_S = 0.5
-DEFAULT_CONVERGED_POSITION_M = 5e-4  # ControllerConfig's defaults
-DEFAULT_CONVERGED_ROTATION_RAD = math.radians(0.5)
 
 router = APIRouter(tags=["motion"], responses=responses(401))
 
@@ -33,22 +38,9 @@ def same_pose(a: dict | None, b: dict, tol: float = POSE_MATCH_TOL) -> bool:
         return False
 
 
-def _tolerances(ctx) -> tuple[float, float]:
-    """The controller's convergence thresholds ([m], [rad]), or its defaults."""
-    config = ctx.client.get_config(timeout=TOLERANCE_QUERY_TIMEOUT_S) or {}
-    return (
-        float(config.get("converged_position_m", DEFAULT_CONVERGED_POSITION_M)),
-        float(config.get("converged_rotation_rad", DEFAULT_CONVERGED_ROTATION_RAD)),
-    )
-
-
-def _within(s: dict, tol_p: float, tol_r: float) -> bool:
-    """Errors inside the thresholds, whatever the code (near a singularity the controller
-    reports NEAR_SINGULAR even on target)."""
-    e_p, e_r = s.get("error_position"), s.get("error_rotation")
-    if not isinstance(e_p, int | float) or not isinstance(e_r, int | float):
-        return False
-    return e_p <= tol_p and e_r <= tol_r
+def _on_target(s: StatusOut, target: dict) -> bool:
+    """Whether the status is tracking `target`."""
+    return s.target is not None and same_pose(s.target.model_dump(), target)
 
 
 @router.put(
@@ -75,14 +67,18 @@ async def put_target(
 ) -> TargetResult:
     """Track `pose` (metres, base frame {1}; the quaternion is normalised).
 
-    Reached means the status says CONVERGED for this target, or its errors are within the
-    controller's `converged_position_m` / `converged_rotation_rad`. An unreachable target is
-    accepted: the controller gets as close as it can, and with
-    `wait=true` the answer says `"reached": false` at the timeout. The wait ends early when
-    the arm is stopped, the drive is lost, or another target or a jog supersedes this one.
-    202 without `wait`, 200 with it.
+    Reached means the controller's activity is CONVERGED for this target: settled, with
+    both errors within `converged_position_m` / `converged_rotation_rad` and the command at
+    rest for `settle_time_s` (errors within tolerance alone are not enough: the command may
+    still be moving). An unreachable target is accepted: the controller gets as close as it
+    can, and once the error has stopped decreasing for `stall_time_s` it gives up and
+    brakes to rest; the answer is then `"reached": false, "reason": "unreachable"`, or
+    `"blocked"` when an obstacle held it back (a target inside or behind a wall, with an
+    environment loaded: the arm gets as close as the space allows). The
+    wait also ends early when the arm is stopped, the drive is lost, or another target or
+    a jog supersedes this one. 202 without `wait`, 200 with it.
     """
-    status = require_enabled(ctx)
+    status = parse_status(require_enabled(ctx))
     ctx.check_lease(cid)
     target = pose.to_json()
     ctx.client.send_target(target, cid)
@@ -91,27 +87,34 @@ async def put_target(
             target=target,
             reached=None,
             reason="not_waited",
-            code=status.get("code"),
+            code=None if status is None else status.code,
             error_position=None,
             error_rotation=None,
             elapsed_s=0.0,
         )
     response.status_code = 200
     t0 = time.monotonic()
-    tol_p, tol_r = await run_in_threadpool(_tolerances, ctx)
     state = {"seen": False, "reason": "timeout"}
 
-    def finished(s: dict) -> bool:
-        if s.get("stop_latched"):
+    def finished(d: dict) -> bool:
+        s = parse_status(json_safe(d))
+        if s is None:
+            return False  # not a status this version reads: wait for the next
+        if s.stop_latched:
             state["reason"] = "stopped"
             return True
-        if not s.get("enabled", True):
+        if not s.enabled:
             state["reason"] = "drive_lost"
             return True
-        if same_pose(s.get("target"), target):
+        if _on_target(s, target):
             state["seen"] = True
-            if s.get("code") == "CONVERGED" or _within(s, tol_p, tol_r):
+            if s.activity is Activity.CONVERGED:
                 state["reason"] = "converged"
+                return True
+            if s.activity is Activity.UNREACHABLE:
+                # given up while the velocity damper held the arm back: a wall in the way
+                blocked = Condition.NEAR_COLLISION in s.conditions
+                state["reason"] = "blocked" if blocked else "unreachable"
                 return True
         elif state["seen"]:
             state["reason"] = "superseded"
@@ -121,15 +124,15 @@ async def put_target(
     final = await run_in_threadpool(ctx.client.wait_status, finished, timeout)
     if final is None:
         state["reason"] = "timeout"
-        final = ctx.client.status or {}
-    final = json_safe(final)
-    on_target = same_pose(final.get("target"), target)
+        final = ctx.client.status
+    last = None if final is None else parse_status(json_safe(final))
+    on_target = last is not None and _on_target(last, target)
     return TargetResult(
         target=target,
         reached=state["reason"] == "converged",
         reason=state["reason"],
-        code=final.get("code"),
-        error_position=final.get("error_position") if on_target else None,
-        error_rotation=final.get("error_rotation") if on_target else None,
+        code=None if last is None else last.code,
+        error_position=last.error_position if on_target else None,
+        error_rotation=last.error_rotation if on_target else None,
         elapsed_s=time.monotonic() - t0,
     )

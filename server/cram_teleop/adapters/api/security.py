@@ -8,11 +8,15 @@
   the server's own (http://host:api_port), the viser scene's, or one of `allowed_origins`.
   A request without `Origin` (not a browser) is allowed: it still needs the token.
 * Bodies: larger than 64 KiB is a 413, decided on Content-Length and on the bytes actually
-  streamed, before anything parses them.
+  streamed, before anything parses them; a body not received within `BODY_TIMEOUT_S` is a
+  408 (the connection is closed); JSON nested deeper than 32 levels or holding an integer
+  of more than 4300 digits is a 422, like any other malformed JSON. All of this happens
+  before authentication.
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 import secrets
 from collections.abc import Iterable
@@ -23,7 +27,11 @@ from fastapi import Depends, HTTPException, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from cram_teleop.adapters.api.jsonlimits import JsonLimitError, parse_json
+
 MAX_BODY_BYTES = 64 * 1024
+BODY_TIMEOUT_S = 5.0
+"""A request body must arrive whole within this long after its headers [s]."""
 SUBPROTOCOL = "cram.v1"
 """The WebSocket subprotocol the server selects when a client offers it."""
 BEARER_PREFIX = "bearer."
@@ -161,16 +169,26 @@ def _is_json(scope: Scope) -> bool:
 
 
 class BodyGuardMiddleware:
-    """Answer 413 to an HTTP request body over `max_bytes`, before any parsing; 422 to a
-    JSON body that is not UTF-8 text.
+    """Answer 413 to an HTTP request body over `max_bytes`, before any parsing; 408 to one
+    that does not arrive within `timeout_s`; 422 to a JSON body that is not UTF-8 text, is
+    nested too deeply or holds an integer too long to convert.
 
     Checks the Content-Length header, then reads the body (at most `max_bytes` + one chunk)
-    and replays it to the application.
+    and replays it to the application. `path_limits` gives other limits for exact paths
+    (`PUT /environment`: a URDF of 1 MiB).
     """
 
-    def __init__(self, app: ASGIApp, max_bytes: int = MAX_BODY_BYTES) -> None:
+    def __init__(
+        self,
+        app: ASGIApp,
+        max_bytes: int = MAX_BODY_BYTES,
+        timeout_s: float = BODY_TIMEOUT_S,
+        path_limits: dict[str, int] | None = None,
+    ) -> None:
         self.app = app
         self.max_bytes = max_bytes
+        self.timeout_s = timeout_s
+        self.path_limits = dict(path_limits or {})
 
     async def _reply(self, send: Send, status: int, detail: str | list, **extra: str) -> None:
         body = json.dumps({"detail": detail, **extra}).encode()
@@ -191,7 +209,8 @@ class BodyGuardMiddleware:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        too_large = f"request body exceeds {self.max_bytes} bytes"
+        max_bytes = self.path_limits.get(scope.get("path", ""), self.max_bytes)
+        too_large = f"request body exceeds {max_bytes} bytes"
         for name, value in scope.get("headers", ()):
             if name == b"content-length":
                 try:
@@ -199,29 +218,41 @@ class BodyGuardMiddleware:
                 except ValueError:
                     await self._reply(send, 400, "invalid Content-Length header")
                     return
-                if length > self.max_bytes:
+                if length > max_bytes:
                     await self._reply(send, 413, too_large)
                     return
         chunks: list[bytes] = []
         total = 0
-        while True:
-            message = await receive()
-            if message["type"] != "http.request":  # the client went away
-                return
-            chunk = message.get("body", b"")
-            total += len(chunk)
-            if total > self.max_bytes:
-                await self._reply(send, 413, too_large)
-                return
-            chunks.append(chunk)
-            if not message.get("more_body", False):
-                break
+        try:
+            async with asyncio.timeout(self.timeout_s):
+                while True:
+                    message = await receive()
+                    if message["type"] != "http.request":  # the client went away
+                        return
+                    chunk = message.get("body", b"")
+                    total += len(chunk)
+                    if total > max_bytes:
+                        await self._reply(send, 413, too_large)
+                        return
+                    chunks.append(chunk)
+                    if not message.get("more_body", False):
+                        break
+        except TimeoutError:
+            detail = f"request body not received within {self.timeout_s:g} s"
+            await self._reply(send, 408, detail)
+            return
         body = b"".join(chunks)
         if body and _is_json(scope):
+            msg = None
             try:
-                body.decode("utf-8")
+                parse_json(body.decode("utf-8"))
             except UnicodeDecodeError as exc:
                 msg = f"malformed JSON: not UTF-8 text (byte {exc.start})"
+            except JsonLimitError as exc:
+                msg = str(exc)
+            except ValueError:
+                pass  # other malformed JSON: FastAPI's 422 gives the position
+            if msg is not None:
                 issue = {"loc": ["body"], "msg": msg, "type": "json_invalid"}
                 await self._reply(send, 422, [issue], message=f"body: {msg}")
                 return

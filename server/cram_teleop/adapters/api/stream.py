@@ -19,10 +19,12 @@ Client -> server:
     {"type": "stop"}
 
 Hold-to-run: a non-zero jog is held and re-sent to the controller every 50 ms (each time with
-a 0.1 s expiry) for as long as the client is heard from (any message is a heartbeat). After
-200 ms of silence the server sends a zero jog and stops re-sending; a zero jog from the
-client releases at once. Even if this process hangs, the last jog expires in the controller
-by itself within 0.2 s.
+a 0.1 s expiry) for as long as the client is heard from (any message is a heartbeat); a zero
+jog from the client releases at once. The budget: a client refreshes every 50 ms; a busy
+browser may deliver them late, so up to 250 ms of silence (five periods) is tolerated; the
+watchdog looks every 25 ms, so a silent client's jog is released (zero jog) at most 275 ms
+after its last message, within the 300 ms stop deadline. Even if this process hangs, the
+last jog expires in the controller by itself within 0.1 s of its last refresh.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from cram_teleop.adapters.api.deps import DEFAULT_CLIENT_ID, ApiContext, context_of
 from cram_teleop.adapters.api.errors import issues, one_line
+from cram_teleop.adapters.api.jsonlimits import JsonLimitError, parse_json
 from cram_teleop.adapters.api.models import (
     CLIENT_ID_PATTERN,
     ClientMessage,
@@ -53,8 +56,9 @@ from cram_teleop.adapters.api.security import (
 )
 from cram_teleop.control.lease import LeaseHeld
 
-HEARTBEAT_TIMEOUT_S = 0.2
-"""Silence after which a held jog is stopped [s]."""
+HEARTBEAT_TIMEOUT_S = 0.25
+"""Silence after which a held jog is stopped [s]: five refresh periods of a client's jitter;
+plus the watchdog's look period (REFRESH_PERIOD_S / 2), within the 0.3 s stop deadline."""
 REFRESH_PERIOD_S = 0.05
 """A held jog is re-sent to the controller this often [s]."""
 REFRESH_DURATION_S = 0.1
@@ -87,9 +91,9 @@ def parse_message(raw: str | bytes) -> TwistMsg | JointsMsg | Any:
         InvalidMessage: the message says what is wrong and where.
     """
     try:
-        obj = json.loads(raw, parse_constant=_no_constants)
-    except InvalidMessage:
-        raise
+        obj = parse_json(raw, parse_constant=_no_constants)
+    except (InvalidMessage, JsonLimitError) as exc:
+        raise InvalidMessage(str(exc)) from None
     except (ValueError, UnicodeDecodeError) as exc:
         raise InvalidMessage(f"malformed JSON: {exc}") from None
     try:
@@ -185,6 +189,12 @@ class StreamSession:
     async def _refuse_motion(self) -> bool:
         """Send an error and drop the held jog when the caller may not move the arm now."""
         status = self.ctx.status()
+        if status is not None and status.get("controller_connected") is False:
+            self.held = None  # a held jog never outlives the controller it was sent to
+            await self.error(
+                503, "the controller is gone: it comes back stopped and needs POST /enable"
+            )
+            return True
         if status is None or not status.get("enabled", False):
             self.held = None
             code = None if status is None else status.get("code")

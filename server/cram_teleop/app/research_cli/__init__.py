@@ -51,8 +51,13 @@ def progress_bars() -> Iterator:
         yield bar
 
 
-def parse_weight(text: str):
-    """`1,1,10` (diagonal) or nine numbers (row-major 3 x 3) -> a (3, 3) list."""
+def parse_weight(text: str | None):
+    """`1,1,10` (diagonal) or nine numbers (row-major 3 x 3) -> a (3, 3) list; None: the
+    paper's peg-in-hole W (CRAM's ``peg_in_hole`` task weights, `core.configurations`)."""
+    if text is None:
+        from cram_teleop.core.configurations import cram_configurations
+
+        return cram_configurations().weights("peg_in_hole").matrix.tolist()
     values = [float(v) for v in text.replace(" ", "").split(",") if v]
     if len(values) == 3:
         return [[values[0], 0.0, 0.0], [0.0, values[1], 0.0], [0.0, 0.0, values[2]]]

@@ -40,7 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--no-null-space", action="store_true", help="skip the null-space comparison"
     )
     parser.add_argument(
-        "--W", default="1,1,10", help="task ellipsoid of Δ_W: 3 diagonal or 9 numbers (1,1,10)"
+        "--W",
+        default=None,
+        help="task ellipsoid of Δ_W: 3 diagonal or 9 numbers (default: the peg-in-hole W)",
     )
     parser.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     parser.add_argument(
@@ -66,7 +68,7 @@ def command_line(args: argparse.Namespace) -> str:
             parts += [flag, value]
     if args.no_null_space:
         parts.append("--no-null-space")
-    if args.W != "1,1,10":
+    if args.W is not None:
         parts += ["--W", args.W]
     if args.workers != 2:
         parts += ["--workers", str(args.workers)]

@@ -15,7 +15,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="random seed (0)")
     parser.add_argument("--voxel", type=float, default=0.05, help="voxel edge [m] (0.05)")
     parser.add_argument(
-        "--W", default="1,1,10", help="task ellipsoid: 3 diagonal or 9 numbers (1,1,10)"
+        "--W",
+        default=None,
+        help="task ellipsoid: 3 diagonal or 9 numbers (default: the peg-in-hole W)",
     )
 
 

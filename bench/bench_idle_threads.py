@@ -1,0 +1,171 @@
+"""CPU use of the controller process at rest, per thread (the loop, Zenoh's, the others).
+
+Issue 15: the controller process at 500 Hz, idle, at most 15 % of one core. This starts one
+`cram-teleop controller` and one `cram-teleop drive-sim` on a free loopback port (no web
+process, no real-time priority), waits until the drive is enabled and the arm holds still,
+with a Zenoh subscriber to its status in this process (standing in for the web process, so
+that the statuses do go out), and reads each thread's CPU time (user + system, /proc/PID/task/TID/stat) over `--seconds`.
+Threads are grouped by their name: Zenoh's Tokio workers carry theirs (`rx-0`, `tx-0`,
+`net-0`, `acc-0`, `app-0`, ...); Python's threads are all named after the process on
+Python 3.11, so the busiest of them is reported as the loop when it is the one that runs the
+ticks (`--py-spy` confirms it with a `py-spy dump`).
+
+    python bench/bench_idle_threads.py [--seconds 10] [--record] [--py-spy] [--profile FILE]
+
+`--profile FILE` samples the controller with `py-spy record --nonblocking --threads` over the
+measured span instead (py-spy reads the process from outside at 250 Hz; the CPU figures of
+that run include its reads; use it for the split, not the total).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+from cram_teleop.adapters.bus import open_session
+from cram_teleop.adapters.ctrl_bus import ctrl_keys
+from cram_teleop.testing import free_port
+
+TICKS_PER_S = os.sysconf("SC_CLK_TCK")
+
+
+def thread_cpu(pid: int) -> dict[int, tuple[str, float]]:
+    """{tid: (name, user + system CPU time [s])} of the threads of `pid`."""
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            text = (task / "stat").read_text()
+        except OSError:
+            continue  # the thread ended
+        name = text[text.index("(") + 1 : text.rindex(")")]
+        parts = text.rsplit(")", 1)[1].split()
+        out[int(task.name)] = (name, (int(parts[11]) + int(parts[12])) / TICKS_PER_S)
+    return out
+
+
+def group(name: str) -> str:
+    """Zenoh's numbered worker threads (`rx-3`) as one group (`rx-*`)."""
+    head, _, tail = name.rpartition("-")
+    return f"{head}-*" if head and tail.isdigit() else name
+
+
+def wait_enabled(proc_out: Path, deadline_s: float) -> None:
+    while time.monotonic() < deadline_s:
+        if "controller running" in proc_out.read_text(errors="replace"):
+            return
+        time.sleep(0.2)
+    raise SystemExit(f"the controller did not start; its log:\n{proc_out.read_text()}")
+
+
+def main(seconds: float, warmup: float, record: bool, py_spy: bool, profile: str | None) -> int:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    tmp = Path(tempfile.mkdtemp(prefix="cram-idle-"))
+    env = {**os.environ, "CRAM_REALTIME": "false"}
+    cli = [sys.executable, "-m", "cram_teleop.cli"]
+    ctrl_args = ["controller", "--zenoh-listen", endpoint, "--data-dir", str(tmp / "data")]
+    if not record:
+        ctrl_args.append("--no-record")
+    log_c, log_d = tmp / "controller.log", tmp / "drive.log"
+    with log_c.open("w") as fc, log_d.open("w") as fd:
+        ctrl = subprocess.Popen([*cli, *ctrl_args], stdout=fc, stderr=subprocess.STDOUT, env=env)
+        drive = subprocess.Popen(
+            [*cli, "drive-sim", "--zenoh-connect", endpoint],
+            stdout=fd,
+            stderr=subprocess.STDOUT,
+            env=env,
+        )
+        statuses = [0]
+
+        def on_status(sample) -> None:
+            statuses[0] += 1
+
+        session = open_session("peer", [], [endpoint])
+        sub = session.declare_subscriber(ctrl_keys("cram")["status"], on_status)
+        try:
+            wait_enabled(log_c, time.monotonic() + 60.0)
+            time.sleep(warmup)  # imports done, the drive settled and enabled, the arm at rest
+            before = thread_cpu(ctrl.pid)
+            proc_before = thread_cpu(drive.pid)
+            t0, n0 = time.monotonic(), statuses[0]
+            if profile:
+                spy = [
+                    "py-spy",
+                    "record",
+                    "--nonblocking",
+                    "--threads",
+                    "--format",
+                    "raw",
+                    "-r",
+                    "250",
+                ]
+                subprocess.run(
+                    [*spy, "-d", str(round(seconds)), "-o", profile, "-p", str(ctrl.pid)],
+                    check=True,
+                    capture_output=True,
+                )
+            else:
+                time.sleep(seconds)
+            span = time.monotonic() - t0
+            status_hz = (statuses[0] - n0) / span
+            after = thread_cpu(ctrl.pid)
+            proc_after = thread_cpu(drive.pid)
+            dump = ""
+            if py_spy and shutil.which("py-spy"):
+                dump = subprocess.run(
+                    ["py-spy", "dump", "--pid", str(ctrl.pid)], capture_output=True, text=True
+                ).stdout
+        finally:
+            sub.undeclare()
+            session.close()
+            for p in (drive, ctrl):
+                p.terminate()
+            for p in (drive, ctrl):
+                p.wait(10)
+    shares = {
+        tid: (name, (cpu - before[tid][1] if tid in before else cpu) / span)
+        for tid, (name, cpu) in after.items()
+    }
+    py_threads = sorted(
+        ((s, tid) for tid, (name, s) in shares.items() if name.startswith("python")),
+        reverse=True,
+    )
+    groups: dict[str, float] = defaultdict(float)
+    for tid, (name, s) in shares.items():
+        if py_threads and tid == py_threads[0][1]:
+            groups["python: busiest (the loop)"] += s
+        elif name.startswith("python"):
+            groups["python: the others"] += s
+        else:
+            groups[group(name)] += s
+    total = sum(s for _, s in shares.values())
+    drive_total = sum(
+        cpu - proc_before.get(tid, ("", 0.0))[1] for tid, (_, cpu) in proc_after.items()
+    )
+    print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; recording {record}")
+    print(f"controller process at rest over {span:.1f} s: {100 * total:.1f} % of one core")
+    for name, s in sorted(groups.items(), key=lambda kv: -kv[1]):
+        print(f"  {name:28s} {100 * s:6.1f} %")
+    print(f"statuses received: {status_hz:.0f} Hz")
+    print(f"drive-sim process: {100 * drive_total / span:.1f} % of one core")
+    if dump:
+        print(dump)
+    return 0
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=10.0, help="measured span [s] (10)")
+    parser.add_argument("--warmup", type=float, default=4.0, help="after start-up [s] (4)")
+    parser.add_argument("--record", action="store_true", help="record the session too")
+    parser.add_argument("--py-spy", action="store_true", help="print a py-spy dump after")
+    parser.add_argument("--profile", metavar="FILE", help="py-spy record into FILE (raw)")
+    a = parser.parse_args()
+    raise SystemExit(main(a.seconds, a.warmup, a.record, a.py_spy, a.profile))

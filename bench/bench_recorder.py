@@ -1,0 +1,139 @@
+"""Recording cost: CPU per tick and bytes per tick of format 2 (JSON) and format 3 (protobuf).
+
+Runs the real controller and loop in simulated time against the drive model and keeps every
+tick's (command, status, inputs), as the recorder's tick hook receives them: once with the arm
+moving all the time (a new target every second, back and forth) and once at rest. Then feeds
+the same ticks to a `SessionRecorder` of each encoding, in this thread: per tick, the CPU time
+(`time.thread_time_ns`) of `on_tick` (the loop thread's part) plus the writer's `_write_item`
+(serialise, add to the chunk, compress the chunk when it closes) plus, every 0.25 s of ticks,
+the statistics message and flush the writer thread does. That is all the recorder costs the
+controller process per tick. Bytes: the file's size after its summary, per tick and per hour at
+the session's rate.
+
+    python bench/bench_recorder.py [--ticks 5000] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "server"))
+
+from cram_teleop.adapters.recorder import SessionRecorder, robot_info
+from cram_teleop.adapters.recording_format import floats
+from cram_teleop.control.config import ControllerConfig
+from cram_teleop.control.controller import Controller
+from cram_teleop.control.loop import ControlLoop
+from cram_teleop.core.drive_model import DriveModel
+from cram_teleop.core.robot import load_robot
+from cram_teleop.core.transforms import matrix_to_wxyz
+
+HOME = np.array([0.65, 0.51, -0.54, -0.3, 0.67, -0.84, 0.74, -0.89, 0.01, -0.54, -0.3, 0.34])
+
+
+class _Sink:
+    def publish_command(self, position, velocity, flags) -> None:
+        pass
+
+
+def session(robot, ticks: int, moving: bool):
+    """(controller, [(cmd, status, inputs)] of every tick) of a simulated session."""
+    from cram_teleop.core.inputs import parse_pose
+
+    config = ControllerConfig.from_robot(robot)
+    ctrl = Controller(robot, config, HOME)
+    clock = {"t": 0.0}
+    loop = ControlLoop(ctrl, _Sink(), clock=lambda: clock["t"])
+    items = []
+    loop.add_tick_hook(lambda c, s, i: items.append((c, s, i)))
+    drive = DriveModel(robot.limits, HOME)
+    T = robot.fk(HOME)
+    wxyz = matrix_to_wxyz(T[:3, :3])
+    targets = [parse_pose(T[:3, 3] + d, wxyz) for d in ([0.06, -0.04, 0.03], [-0.05, 0.04, -0.02])]
+    loop.submit_measured(drive.position, 0)
+    every = round(config.rate_hz)  # a new target every second
+    for k in range(1, ticks + 1):
+        clock["t"] = k * config.dt
+        if moving and k >= 200 and k % every == 0:
+            loop.submit_target(targets[(k // every) % 2], "bench")
+        cmd, _ = loop.step_once()
+        s = drive.step(config.dt, cmd.position, enabled=cmd.enabled, stop=cmd.stop_latched)
+        loop.submit_measured(s.position, k)
+    return ctrl, items, config.rate_hz
+
+
+def measure(robot, ctrl, items, rate_hz: float, encoding: str, folder: Path):
+    """(per-tick CPU [µs] array, on_tick CPU [µs] array, file bytes)."""
+    path = folder / f"{encoding}.mcap"
+    rec = SessionRecorder(path, ctrl, robot_info(robot, None, None), encoding=encoding)
+    rec._open(ctrl.config, floats(HOME), 0, 0.0)  # what start() does, without the thread
+    flush_every = max(1, round(0.25 * rate_hz))  # the writer's flush interval
+    cpu = np.empty(len(items))
+    hook = np.empty(len(items))
+    now = time.thread_time_ns
+    for k, (cmd, status, inputs) in enumerate(items):
+        t0 = now()
+        rec.on_tick(cmd, status, inputs)
+        t1 = now()
+        while rec._queue:
+            rec._write_item(rec._queue.popleft())
+        if (k + 1) % flush_every == 0:
+            rec._write_stats()
+        t2 = now()
+        cpu[k], hook[k] = (t2 - t0) / 1e3, (t1 - t0) / 1e3
+    rec._closed = True
+    rec._finish_file()
+    return cpu, hook, path.stat().st_size
+
+
+def main(ticks: int = 5000, repeats: int = 3) -> None:
+    robot = load_robot()
+    import mcap
+
+    print(
+        f"# {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}, "
+        f"mcap {getattr(mcap, '__version__', '?')}, load average at the start "
+        f"{os.getloadavg()[0]:.1f}"
+    )
+    print(f"# {ticks} ticks per session, {repeats} repeats; CPU per tick [µs] of the recorder")
+    print(
+        f"{'session':8} {'encoding':22} {'median':>7} {'p99':>7} {'mean':>7} "
+        f"{'on_tick':>7} {'B/tick':>7} {'MB/h':>7}"
+    )
+    for moving in (True, False):
+        ctrl, items, rate = session(robot, ticks, moving)
+        rows = {}
+        for _ in range(repeats):  # interleaved: both encodings see the same neighbours
+            for encoding in ("json", "protobuf"):
+                with tempfile.TemporaryDirectory() as d:
+                    rows.setdefault(encoding, []).append(
+                        measure(robot, ctrl, items, rate, encoding, Path(d))
+                    )
+        for encoding, runs in rows.items():
+            cpu = np.concatenate([r[0] for r in runs])
+            hook = np.concatenate([r[1] for r in runs])
+            size = statistics.median(r[2] for r in runs)
+            label = {"json": "format 2 (JSON)", "protobuf": "format 3 (protobuf)"}[encoding]
+            per_tick = size / ticks
+            print(
+                f"{'moving' if moving else 'at rest':8} {label:22} {np.median(cpu):7.1f} "
+                f"{np.percentile(cpu, 99):7.1f} {cpu.mean():7.1f} {np.median(hook):7.2f} "
+                f"{per_tick:7.0f} {per_tick * rate * 3600 / 1e6:7.0f}"
+            )
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ticks", type=int, default=5000)
+    parser.add_argument("--repeats", type=int, default=3)
+    a = parser.parse_args()
+    main(a.ticks, a.repeats)

@@ -1,0 +1,188 @@
+"""The recording's `/tf` channel: link transforms on Foxglove's ``foxglove.FrameTransforms``.
+
+Foxglove's 3D panel places a URDF's links (the ``cram.urdf`` attachment, see
+`cram_teleop.adapters.recorder`) by the transforms of a channel whose schema is one of its
+well-known ones. `frame_transforms_schema` declares ``foxglove.FrameTransforms`` with the field
+numbers of Foxglove's published ``.proto`` files (``foxglove/FrameTransforms.proto``,
+``FrameTransform.proto``, ``Vector3.proto``, ``Quaternion.proto``, proto3) and
+``google.protobuf.Timestamp``; `recording_proto.descriptor_set` writes it into the file.
+
+`FrameTransformsEncoder` writes one message with precomputed bytes: each transform is its
+timestamp (the same for all), its two frame names (constant per edge) and 67 bytes of
+translation and rotation (tags and eight doubles at fixed places); the constant edges (fixed
+joints) are packed once.
+"""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import numpy as np
+
+from cram_teleop.adapters.recording_proto import Field, Message, Schema, tag, varint
+from cram_teleop.core.frame_tree import FrameTree
+
+__all__ = [
+    "SCHEMA_NAME",
+    "TOPIC",
+    "URDF_ATTACHMENT",
+    "FrameTransformsEncoder",
+    "RobotTransforms",
+    "frame_transforms_schema",
+    "urdf_text",
+]
+
+SCHEMA_NAME = "foxglove.FrameTransforms"
+TOPIC = "/tf"
+URDF_ATTACHMENT = "cram.urdf"
+URDF_MEDIA_TYPE = "application/xml"
+
+
+def _msg(name: str, *fields: tuple) -> Message:
+    return Message(name, tuple(Field(*f) for f in fields))
+
+
+def frame_transforms_schema() -> Schema:
+    """``foxglove.FrameTransforms`` (package ``foxglove``, proto3)."""
+    messages = (
+        _msg("FrameTransforms", ("transforms", 1, "FrameTransform", True)),
+        _msg(
+            "FrameTransform",
+            ("timestamp", 1, "google.protobuf.Timestamp"),
+            ("parent_frame_id", 2, "string"),
+            ("child_frame_id", 3, "string"),
+            ("translation", 4, "Vector3"),
+            ("rotation", 5, "Quaternion"),
+        ),
+        _msg("google.protobuf.Timestamp", ("seconds", 1, "int64"), ("nanos", 2, "int32")),
+        _msg("Vector3", ("x", 1, "double"), ("y", 2, "double"), ("z", 3, "double")),
+        _msg(
+            "Quaternion",
+            ("x", 1, "double"),
+            ("y", 2, "double"),
+            ("z", 3, "double"),
+            ("w", 4, "double"),
+        ),
+    )
+    return Schema(
+        "FrameTransforms", {m.name: m for m in messages}, {}, package="foxglove", syntax="proto3"
+    )
+
+
+# translation (4): Vector3 {x 1, y 2, z 3}; rotation (5): Quaternion {x 1, y 2, z 3, w 4}
+_POSE = struct.Struct("<BBBdBdBdBBBdBdBdBd")
+_POSE_HEAD = (tag(4, 2)[0], 27, 0x09)
+_POSE_BYTES = _POSE.size  # 67
+_TRANSFORM = tag(1, 2)  # FrameTransforms.transforms
+
+
+def _pose_bytes(p, wxyz) -> bytes:
+    x, y, z = (float(v) for v in p)
+    w, qx, qy, qz = (float(v) for v in wxyz)
+    return _POSE.pack(
+        *_POSE_HEAD, x, 0x11, y, 0x19, z, tag(5, 2)[0], 36, 0x09, qx, 0x11, qy, 0x19, qz, 0x21, w
+    )
+
+
+def _names(parent: str, child: str) -> bytes:
+    p, c = parent.encode(), child.encode()
+    return tag(2, 2) + varint(len(p)) + p + tag(3, 2) + varint(len(c)) + c
+
+
+class FrameTransformsEncoder:
+    """Encodes ``foxglove.FrameTransforms`` messages for a fixed list of edges.
+
+    Args:
+        edges: (parent, child) frame names whose transform changes each message.
+        constant: (parent, child) frame names with a constant transform.
+        constant_p: (k, 3) their translations [m].
+        constant_wxyz: (k, 4) their rotations (w, x, y, z).
+    """
+
+    def __init__(self, edges, constant=(), constant_p=(), constant_wxyz=()) -> None:
+        self._edge_names = [_names(p, c) for p, c in edges]
+        self._constant = [
+            _names(p, c) + _pose_bytes(t, r)
+            for (p, c), t, r in zip(constant, constant_p, constant_wxyz, strict=True)
+        ]
+        self._heads: dict[int, tuple[list[bytes], list[bytes]]] = {}
+        self._n = len(self._edge_names)
+
+    def _heads_for(self, ts_len: int) -> tuple[list[bytes], list[bytes]]:
+        """The (tag, length) of each transform when its timestamp field is `ts_len` bytes."""
+        heads = self._heads.get(ts_len)
+        if heads is None:
+            edges = [_TRANSFORM + varint(ts_len + len(n) + _POSE_BYTES) for n in self._edge_names]
+            const = [_TRANSFORM + varint(ts_len + len(b)) for b in self._constant]
+            heads = self._heads[ts_len] = (edges, const)
+        return heads
+
+    def encode(self, stamp_ns: int, p: np.ndarray, wxyz: np.ndarray) -> bytes:
+        """The message at time `stamp_ns` [ns since the epoch] of the edges' transforms:
+        translations `p` (n, 3) [m] and rotations `wxyz` (n, 4)."""
+        sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+        inner = (tag(1, 0) + varint(sec) if sec else b"") + (
+            tag(2, 0) + varint(nsec) if nsec else b""
+        )
+        ts = tag(1, 2) + varint(len(inner)) + inner
+        heads, const_heads = self._heads_for(len(ts))
+        values = np.concatenate((p, wxyz[:, 1:], wxyz[:, :1]), axis=1).tolist()  # x y z w
+        pack, h4, h5 = _POSE.pack, _POSE_HEAD, tag(5, 2)[0]
+        parts = []
+        for k in range(self._n):
+            x, y, z, qx, qy, qz, w = values[k]
+            parts += (heads[k], ts, self._edge_names[k])
+            parts.append(
+                pack(*h4, x, 0x11, y, 0x19, z, h5, 36, 0x09, qx, 0x11, qy, 0x19, qz, 0x21, w)
+            )
+        for head, body in zip(const_heads, self._constant, strict=True):
+            parts += (head, ts, body)
+        return b"".join(parts)
+
+
+def urdf_text(robot: dict) -> bytes | None:
+    """The URDF file a `robot_info` dict names (CRAM's default when its ``urdf`` is None),
+    as bytes; None when it cannot be read."""
+    from cram_teleop.core import description
+
+    urdf = robot.get("urdf")
+    path = Path(urdf) if urdf else description.default_urdf_path()
+    try:
+        return path.read_bytes()
+    except OSError:
+        return None
+
+
+class RobotTransforms:
+    """The `/tf` message of a tick: every URDF joint's parent -> child link transform at the
+    commanded joint vector (`FrameTree`), the frame ``ee`` (the end-effector frame `ee_frame`,
+    fixed to its link) and ``target`` (the status's target, when there is one) in the root link.
+
+    Args:
+        tree: the robot's joint tree (used from the writer thread only).
+        ee_frame: the model's end-effector frame.
+    """
+
+    def __init__(self, tree: FrameTree, ee_frame: str) -> None:
+        self._tree = tree
+        link, T_link_ee = tree.anchor(ee_frame)
+        fixed = [*tree.fixed, (link, "ee")]
+        ft = (
+            np.vstack((tree.fixed_transforms[0], T_link_ee[0])),
+            np.vstack((tree.fixed_transforms[1], T_link_ee[1])),
+        )
+        edges = list(tree.movable)
+        self._with_target = FrameTransformsEncoder([*edges, (tree.root, "target")], fixed, *ft)
+        self._without_target = FrameTransformsEncoder(edges, fixed, *ft)
+
+    def encode(self, stamp_ns: int, q: np.ndarray, status) -> bytes:
+        """The message for commanded `q` (n,) and `status` (its ``target``) at `stamp_ns`
+        [ns since the epoch]."""
+        p, wxyz = self._tree.movable_transforms(q)
+        target = status.target
+        if target is None:
+            return self._without_target.encode(stamp_ns, p, wxyz)
+        p = np.vstack((p, target.position))
+        wxyz = np.vstack((wxyz, target.wxyz))
+        return self._with_target.encode(stamp_ns, p, wxyz)

@@ -1,0 +1,484 @@
+"""The confined space: environments of fixed geometry, and the arm's clearance to them.
+
+An *environment* is a URDF of fixed links in the robot's base frame {1} (its root link is
+{1}): each link's `<collision>` elements (box, cylinder, sphere; meshes STL/OBJ/DAE by file
+path) are obstacles, and a link without geometry whose name starts with `inspection` is an
+inspection point (a place the tip is meant to reach). Shipped environments are generated from
+a small TOML data file (:func:`read_environment_spec`, :func:`generate_environment_urdf`), as
+the robot's URDF is generated from its DH table.
+
+:class:`CollisionChecker` merges the robot's collision geometry (the `<collision>` elements of
+its URDF, see `core.description`) and an environment into one Pinocchio `GeometryModel` and
+answers, for a configuration q, the distance of every pair (coal through Pinocchio, signed:
+negative when the shapes overlap):
+
+- self pairs: two robot bodies that are not adjacent (see :func:`_adjacent`);
+- environment pairs: a moving robot body and an obstacle. The robot's fixed geometry (the
+  rail) against the environment does not depend on q: it is checked once, when the checker
+  is built, and is not a pair.
+
+A broad phase keeps the cost small: each shape's bounding sphere gives a lower bound of the
+pair's distance (centre distance minus both radii), and exact distances are computed in
+increasing order of that bound, stopping when the bound exceeds the best distance found
+(:meth:`CollisionChecker.clearance`) or the influence distance
+(:meth:`CollisionChecker.distances`). The results are exact, not approximations.
+
+Units: metres; points and normals in the base frame {1}.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import coal
+import numpy as np
+import pinocchio as pin
+
+from cram_teleop.core import description
+from cram_teleop.core import environment as _environment
+from cram_teleop.core._broad_phase import lower_bounds as _lower_bounds
+from cram_teleop.core.clearance import Clearance
+from cram_teleop.core.environment import Environment, StartInCollision
+from cram_teleop.core.robot import Robot
+from cram_teleop.errors import InvalidInput, RobotModelError
+
+__all__ = ["Clearance", "CollisionChecker", "PairDistance", *_environment.__all__]
+"""The checker's names, and `core.environment`'s (re-exported: `collision.load_environment`
+and the others still work)."""
+
+
+def __getattr__(name: str):
+    if name in _environment.__all__:
+        return getattr(_environment, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+_INVARIANT_SAMPLES = 32
+_INVARIANT_M = 1e-6  # [m]: a pair whose distance moves less than this is invariant
+_BOUND_MARGIN_M = 1e-4
+"""[m] taken off the box and capsule bounds: 100 times coal's GJK tolerance (1e-6 m), so
+that a pair whose computed distance is below a threshold is never left out by them."""
+
+# --- the checker ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PairDistance:
+    """The distance of one pair at one configuration.
+
+    Attributes:
+        distance_m: signed distance [m]; negative when the shapes overlap (penetration depth).
+        link: the robot link (URDF link name) of the first shape.
+        other: the second shape's robot link (self pair) or obstacle name.
+        kind: "self" or "environment".
+        p_link_base: closest point on the first shape, base frame [m], (3,).
+        p_other_base: closest point on the second shape, base frame [m], (3,).
+        normal_base: unit vector from the first shape towards the second, (3,).
+        gradient: d(distance_m)/dq, (n,) [m/m or m/rad], when asked for, else None.
+    """
+
+    distance_m: float
+    link: str
+    other: str
+    kind: Literal["self", "environment"]
+    p_link_base: np.ndarray
+    p_other_base: np.ndarray
+    normal_base: np.ndarray
+    gradient: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class _Pair:
+    a: int  # geometry index (robot)
+    b: int  # geometry index (robot or environment)
+    kind: Literal["self", "environment"]
+
+
+def _adjacent(model: pin.Model, i: int, j: int) -> bool:
+    """Whether robot bodies (joints) i < j touch by construction and are never checked.
+
+    Consecutive bodies share a joint. So do bodies i and j when every joint i+2 .. j has its
+    origin on its parent's (a zero-length link: CRAM's universal joints and wrist), since
+    body i ends at joint i+1's centre and body j starts at joint j's, the same point.
+    """
+    if j - i <= 1:
+        return True
+    return all(
+        np.linalg.norm(model.jointPlacements[k].translation) < 1e-12 for k in range(i + 2, j + 1)
+    )
+
+
+class CollisionChecker:
+    """The pairs of a robot and an environment, and their distances at a configuration.
+
+    Holds Pinocchio and coal workspaces: one checker must not be used from two threads.
+
+    Attributes:
+        robot: the robot (its model; the checker has its own Data).
+        environment: the environment, or None (self pairs only).
+        geometry: the merged collision GeometryModel; its `collisionPairs` are exactly the
+            checked pairs (so `pin.computeDistances` computes the same set, unfiltered).
+        pair_names: (link, other) per pair, in the order of `geometry.collisionPairs`.
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        environment: Environment | None = None,
+        urdf_path: str | Path | None = None,
+    ):
+        """Build the pairs.
+
+        Args:
+            robot: the robot.
+            environment: the environment, or None.
+            urdf_path: the robot's URDF with `<collision>` elements (CRAM's when None).
+
+        Raises:
+            RobotModelError: the robot's URDF has no collision geometry.
+            InvalidInput: an obstacle's name is a robot link's, or an obstacle overlaps the
+                robot's fixed geometry (the rail), which no motion can fix.
+        """
+        self.robot = robot
+        self.environment = environment
+        urdf = Path(urdf_path) if urdf_path is not None else description.default_urdf_path()
+        model = robot.model
+        self._model = model
+        self._data = model.createData()
+        gm = pin.buildGeomFromUrdf(model, str(urdf), pin.COLLISION)
+        n_robot = gm.ngeoms
+        if n_robot == 0:
+            raise RobotModelError(f"{urdf.name}: no <collision> geometry")
+        names = {model.frames[o.parentFrame].name for o in gm.geometryObjects}
+        self._link = [model.frames[o.parentFrame].name for o in gm.geometryObjects]
+        if environment is not None:
+            for ob, obj in zip(
+                environment.obstacles, environment.geometry.geometryObjects, strict=True
+            ):
+                if ob.name in names or gm.existGeometryName(ob.name):
+                    raise InvalidInput(
+                        f"environment {environment.name!r}: obstacle {ob.name!r} has the name "
+                        "of a robot link"
+                    )
+                gm.addGeometryObject(pin.GeometryObject(obj))
+                self._link.append(ob.name)
+        self.geometry = gm
+        pairs: list[_Pair] = []
+        joint = [o.parentJoint for o in gm.geometryObjects]
+        for a in range(n_robot):
+            for b in range(a + 1, n_robot):
+                i, j = sorted((joint[a], joint[b]))
+                if not _adjacent(model, i, j):
+                    pairs.append(_Pair(a, b, "self"))
+        static: list[tuple[int, int]] = []
+        for a in range(n_robot):
+            for b in range(n_robot, gm.ngeoms):
+                if joint[a] == 0:
+                    static.append((a, b))
+                else:
+                    pairs.append(_Pair(a, b, "environment"))
+        for p in pairs:
+            gm.addCollisionPair(pin.CollisionPair(p.a, p.b))
+        pairs = self._drop_invariant_pairs(gm, pairs)
+        self._pairs = tuple(pairs)
+        self.pair_names = tuple((self._link[p.a], self._link[p.b]) for p in pairs)
+        self._gdata = pin.GeometryData(gm)
+        # The broad phase: each shape's bounding sphere (centre in its joint's frame, radius).
+        centres, radii = [], []
+        for o in gm.geometryObjects:
+            o.geometry.computeLocalAABB()
+            centres.append(o.placement.act(np.array(o.geometry.aabb_center, dtype=float)))
+            radii.append(float(o.geometry.aabb_radius))
+        # Each fixed shape's bounding box (obstacles and the rail, in the base frame), for a
+        # tighter bound of their pairs: the sphere of a 0.89 m plate or of the rail lets
+        # nearly every link through.
+        box_R, box_c, box_h, box_index = [], [], [], {}
+        for g, o in enumerate(gm.geometryObjects):
+            if joint[g] != 0:
+                continue
+            aabb = o.geometry.aabb_local
+            lo_, hi_ = np.array(aabb.min_, dtype=float), np.array(aabb.max_, dtype=float)
+            box_index[g] = len(box_R)
+            box_R.append(np.array(o.placement.rotation, dtype=float))
+            box_c.append(o.placement.act((lo_ + hi_) / 2))
+            box_h.append((hi_ - lo_) / 2)
+        # Each moving shape's capsule (a segment in its joint's frame, a radius): a
+        # cylinder's axis, a sphere's centre; any other shape, its bounding sphere.
+        seg_local, seg_r = [], []
+        for o, c, r in zip(gm.geometryObjects, centres, radii, strict=True):
+            shape = o.geometry
+            if isinstance(shape, coal.Cylinder):
+                half = o.placement.rotation[:, 2] * float(shape.halfLength)
+                t = np.array(o.placement.translation, dtype=float)
+                seg_local.append([t - half, t + half])
+                seg_r.append(float(shape.radius))
+            elif isinstance(shape, coal.Sphere):
+                t = np.array(o.placement.translation, dtype=float)
+                seg_local.append([t, t])
+                seg_r.append(float(shape.radius))
+            else:
+                seg_local.append([c, c])
+                seg_r.append(r)
+        box_of_pair, moving = [], []
+        for p in pairs:  # at most one shape of a pair is fixed
+            fixed, other = (p.b, p.a) if joint[p.b] == 0 else (p.a, p.b)
+            box_of_pair.append(box_index.get(fixed, -1))
+            moving.append(other)
+        chain = robot.chain
+        self._kernel_args = (
+            np.ascontiguousarray(chain.placements),
+            np.ascontiguousarray(chain.axes),
+            np.ascontiguousarray(chain.revolute),
+            _readonly(np.array(joint, dtype=np.int64)),
+            _readonly(np.array(centres, dtype=float)),
+            _readonly(np.array([p.a for p in pairs], dtype=np.int64)),
+            _readonly(np.array([p.b for p in pairs], dtype=np.int64)),
+            _readonly(np.array([radii[p.a] + radii[p.b] for p in pairs], dtype=float).reshape(-1)),
+            _readonly(np.array(box_of_pair, dtype=np.int64).reshape(-1)),
+            _readonly(np.array(moving, dtype=np.int64).reshape(-1)),
+            _readonly(np.array([radii[g] for g in moving], dtype=float).reshape(-1)),
+            _readonly(np.array(box_R, dtype=float).reshape(-1, 3, 3)),
+            _readonly(np.array(box_c, dtype=float).reshape(-1, 3)),
+            _readonly(np.array(box_h, dtype=float).reshape(-1, 3)),
+            _readonly(np.array(seg_local, dtype=float).reshape(-1, 2, 3)),
+            _readonly(np.array(seg_r, dtype=float)),
+            _BOUND_MARGIN_M,
+        )
+        self._lower = np.empty(len(pairs))
+        self._tight = np.empty(len(pairs))
+        # The placements of `_update`'s last q (its bytes; None: unknown) and the exact
+        # results computed at them, per pair: the guard's clearance of a tick's new
+        # configuration and the next tick's damper rows are at the same q.
+        self._placed_at: bytes | None = None
+        self._jacobians_at: bytes | None = None  # the q of `_data`'s joint Jacobians
+        self._joint_jacobians: dict[int, tuple[np.ndarray, ...]] = {}  # at `_jacobians_at`
+        self._joint_of = [o.parentJoint for o in gm.geometryObjects]
+        self._exact: dict[int, object] = {}
+        # The robot's fixed geometry against the environment: checked once.
+        if static:
+            pin.updateGeometryPlacements(model, self._data, gm, self._gdata, pin.neutral(model))
+            for a, b in static:
+                result = _distance(gm, self._gdata, a, b)
+                if result.min_distance <= 0.0:
+                    raise InvalidInput(
+                        f"environment {environment.name!r}: obstacle {self._link[b]!r} overlaps "
+                        f"the robot's fixed {self._link[a]!r} by "
+                        f"{-result.min_distance * 1e3:.1f} mm"
+                    )
+
+    def _drop_invariant_pairs(self, gm: pin.GeometryModel, pairs: list[_Pair]) -> list[_Pair]:
+        """Remove the pairs whose distance no motion changes (e.g. the rail and the sphere of
+        the first universal joint, which the carriage carries along the rail): their distance
+        varies by less than `_INVARIANT_M` over `_INVARIANT_SAMPLES` configurations drawn
+        (seeded) within the joint limits. They are checked here, once.
+
+        Raises:
+            RobotModelError: such a pair overlaps (in every configuration).
+        """
+        rng = np.random.default_rng(0)
+        gdata = pin.GeometryData(gm)
+        lo, hi = self.robot.limits.q_min, self.robot.limits.q_max
+        samples = np.array(
+            [
+                [r.min_distance for r in _all_distances(self._model, self._data, gm, gdata, q)]
+                for q in rng.uniform(lo, hi, size=(_INVARIANT_SAMPLES, len(lo)))
+            ]
+        )
+        spread = samples.max(axis=0) - samples.min(axis=0)
+        keep = []
+        gm.removeAllCollisionPairs()
+        for k, p in enumerate(pairs):
+            if spread[k] >= _INVARIANT_M:
+                keep.append(p)
+                gm.addCollisionPair(pin.CollisionPair(p.a, p.b))
+            elif samples[0, k] <= 0.0:
+                raise RobotModelError(
+                    f"collision model: {self._link[p.a]!r} and {self._link[p.b]!r} overlap in "
+                    "every configuration; make them adjacent or shrink them"
+                )
+        return keep
+
+    @property
+    def n_pairs(self) -> int:
+        """Number of checked pairs."""
+        return len(self._pairs)
+
+    # --- queries ----------------------------------------------------------------------
+
+    def _update(self, q: np.ndarray) -> np.ndarray:
+        """Place every shape at q; returns each pair's lower bound of the distance [m] by
+        the bounding spheres (the tighter one, with the obstacles' boxes, in `_tight`).
+
+        Nothing is recomputed when q is bit for bit the last q placed: the placements, the
+        bounds and the exact distances already computed at it stay (they are functions of
+        q alone)."""
+        q = np.asarray(q, dtype=float)
+        key = q.tobytes()
+        if key != self._placed_at:
+            self._placed_at = self._jacobians_at = None  # until both are done
+            self._exact.clear()
+            pin.updateGeometryPlacements(self._model, self._data, self.geometry, self._gdata, q)
+            _lower_bounds(q, *self._kernel_args, self._lower, self._tight)
+            self._placed_at = key
+        return self._lower
+
+    def _exact_distance(self, k: int):
+        """Pair k's coal distance result at the placements of `_update`, computed once."""
+        r = self._exact.get(k)
+        if r is None:
+            r = self._exact[k] = pin.computeDistance(self.geometry, self._gdata, k)
+        return r
+
+    def _pair_distance(self, k: int, gradient: bool, within_m: float = math.inf):
+        """Pair k's distance (shapes placed by `_update`), or None when not below `within_m`
+        (checked before anything else is built: most candidates of the broad phase are)."""
+        p = self._pairs[k]
+        r = self._exact_distance(k)
+        if not r.min_distance < within_m:
+            return None
+        p_a = np.array(r.getNearestPoint1(), dtype=float)
+        p_b = np.array(r.getNearestPoint2(), dtype=float)
+        normal = np.array(r.normal, dtype=float)
+        grad = None
+        if gradient:
+            grad = normal @ (self._point_jacobian(p.b, p_b) - self._point_jacobian(p.a, p_a))
+        for v in (p_a, p_b, normal):
+            v.setflags(write=False)
+        return PairDistance(
+            distance_m=float(r.min_distance),
+            link=self._link[p.a],
+            other=self._link[p.b],
+            kind=p.kind,
+            p_link_base=p_a,
+            p_other_base=p_b,
+            normal_base=normal,
+            gradient=grad,
+        )
+
+    def _point_jacobian(self, g: int, p_base: np.ndarray) -> np.ndarray:
+        """(3, n) Jacobian of the velocity of the point p_base fixed on shape g's body."""
+        joint = self._joint_of[g]
+        if joint == 0:
+            return np.zeros((3, self._model.nv))
+        cached = self._joint_jacobians.get(joint)
+        if cached is None:  # once per joint and configuration (`distances` clears them)
+            J = pin.getJointJacobian(self._model, self._data, joint, pin.LOCAL_WORLD_ALIGNED)
+            cached = (J[:3], J[3:], np.array(self._data.oMi[joint].translation))
+            self._joint_jacobians[joint] = cached
+        J_v, J_w, origin = cached
+        r = p_base - origin
+        return J_v - pin.skew(r) @ J_w
+
+    def clearance(self, q: np.ndarray) -> Clearance:
+        """The minimum distance over all pairs at q, exact (broad phase: bounding spheres).
+
+        Args:
+            q: joint vector (n,) [m or rad]; trusted (validate with `Robot.check_q`).
+        """
+        lower = self._update(q)
+        best_k, best = -1, math.inf
+        best_r = None
+        if lower.shape[0] == 0:
+            return Clearance(math.inf, ("", ""), np.full((2, 3), np.nan))
+        order = np.argsort(lower)
+        # The result is the first pair in this order (the spheres' bound) whose distance is
+        # the least. A pair whose tighter bound exceeds some pair's exact distance cannot
+        # be it: those are left out first, the rest visited in order; a pair whose tighter
+        # bound is not below the best so far cannot replace it (strictly less). Only a
+        # positive tighter bound is trusted: coal's penetration depths (EPA) can exceed
+        # what a bounding shape allows (a cylinder through a sphere: 82 mm where the
+        # bounding spheres allow 72 mm).
+        tights = self._tight
+        upper = self._exact_distance(int(np.argmin(tights))).min_distance
+        order = order[(tights[order] <= upper) | (tights[order] <= 0.0)]
+        for k, bound, tight in zip(
+            order.tolist(), lower[order].tolist(), tights[order].tolist(), strict=True
+        ):
+            if bound >= best:
+                break
+            if tight >= best and tight > 0.0:
+                continue
+            r = self._exact_distance(k)
+            if r.min_distance < best:
+                best, best_k, best_r = r.min_distance, k, r
+        if best_r is None:  # no pairs at all
+            return Clearance(math.inf, ("", ""), np.full((2, 3), np.nan))
+        pts = np.array([best_r.getNearestPoint1(), best_r.getNearestPoint2()], dtype=float)
+        pts.setflags(write=False)
+        return Clearance(float(best), self.pair_names[best_k], pts)
+
+    def distances(
+        self, q: np.ndarray, within_m: float = math.inf, *, gradients: bool = False
+    ) -> tuple[PairDistance, ...]:
+        """Every pair nearer than `within_m` at q, nearest first.
+
+        Args:
+            q: joint vector (n,) [m or rad]; trusted.
+            within_m: the influence distance [m] (inf: every pair).
+            gradients: also compute each distance's gradient d(distance)/dq, (n,).
+        """
+        self._update(q)
+        if gradients and self._jacobians_at != self._placed_at:
+            pin.computeJointJacobians(self._model, self._data, q)
+            self._jacobians_at = self._placed_at
+            self._joint_jacobians.clear()
+        out = [
+            d
+            # the spheres' bound as before; a positive tighter bound leaves out more
+            for k in np.flatnonzero(
+                (self._lower < within_m) & ((self._tight < within_m) | (self._tight <= 0.0))
+            )
+            if (d := self._pair_distance(int(k), gradients, within_m)) is not None
+        ]
+        out.sort(key=lambda d: d.distance_m)
+        return tuple(out)
+
+    def distances_unfiltered(self, q: np.ndarray) -> np.ndarray:
+        """Every pair's distance through `pin.computeDistances` (no broad phase), (n_pairs,)
+        [m]: the reference the broad phase is measured against."""
+        self._placed_at = self._jacobians_at = None  # overwritten here
+        self._exact.clear()
+        pin.computeDistances(self._model, self._data, self.geometry, self._gdata, q)
+        return np.array([r.min_distance for r in self._gdata.distanceResults])
+
+    def check_start(self, q: np.ndarray, min_clearance_m: float = 0.0) -> Clearance:
+        """Raise unless q's clearance exceeds `min_clearance_m`; returns the clearance.
+
+        Raises:
+            StartInCollision: the nearest pair is at or below `min_clearance_m` (named).
+        """
+        c = self.clearance(q)
+        if c.min_m <= min_clearance_m:
+            raise StartInCollision(
+                f"start configuration in collision: {c.pair[0]} and {c.pair[1]} at "
+                f"{c.min_m * 1e3:.1f} mm (at least {min_clearance_m * 1e3:.1f} mm needed)"
+            )
+        return c
+
+
+def _all_distances(model, data, gm, gdata, q):
+    pin.computeDistances(model, data, gm, gdata, q)
+    return gdata.distanceResults
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+def _distance(gm: pin.GeometryModel, gdata: pin.GeometryData, a: int, b: int):
+    """coal distance of two shapes of `gm` at the placements in `gdata` (not a pair)."""
+    req = coal.DistanceRequest()
+    res = coal.DistanceResult()
+    coal.distance(
+        gm.geometryObjects[a].geometry,
+        gdata.oMg[a],
+        gm.geometryObjects[b].geometry,
+        gdata.oMg[b],
+        req,
+        res,
+    )
+    return res

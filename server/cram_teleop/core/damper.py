@@ -1,0 +1,283 @@
+"""The velocity damper: a joint step that no pair of shapes can close below a security distance.
+
+For every pair nearer than the influence distance d_i, the damper of Faverjon and
+Tournassoud (1987), in the form of Kanoun, Lamiraux and Wieber (2011) and mc_rtc, bounds the
+rate at which the pair's distance d may shrink:
+
+    d_dot >= -xi (d - d_s) / (d_i - d_s),        d_dot = (dd/dq) q_dot
+
+with the security distance d_s and the damper gain xi [m/s] (the approach speed allowed at
+d = d_i; it falls linearly to zero at d = d_s). Per tick of period dt, for a joint step dq:
+
+    g_k . dq >= b_k,     g_k = dd_k/dq,     b_k = -xi dt (d_k - d_s) / (d_i - d_s)      (1)
+
+A pair below d_s gets b_k > 0: it must move apart. To first order the distance then decays
+towards d_s as exp(-xi t / (d_i - d_s)) and never crosses it, provided xi dt < d_i - d_s
+(checked by the configuration).
+
+`project_step` returns the step nearest to the controller's step dq (the paper's damped step,
+already inside the joint box) that satisfies (1) and the box lo <= dq <= hi:
+
+    min_x  1/2 |S^-1 (x - dq)|^2 + 1/2 |A (x - dq)|^2   s.t.  G x >= b,  lo <= x <= hi   (2)
+
+S = diag(v_max dt), so that every joint's change is measured in units of its own per-tick
+velocity limit (metres and radians are not mixed), and A an optional task term: the
+controller passes the end-effector Jacobian over its per-tick speed limits, weighted, so that
+the correction changes the end effector's motion as little as the rows allow and goes into
+the redundancy otherwise (a jog pressed into a wall stops there rather than sliding the tip
+along it). A step that already satisfies (1) is
+returned as it is, the same array: where no pair is inside d_i, or none is approaching too
+fast, the paper's step is untouched, bit for bit.
+
+(2) is, with H = S^-2 + A'A = L L' and w = L' x, a projection of L' dq onto a polytope with
+a handful of rows (one per near pair plus the box). It is solved exactly by the dual
+active-set method of Goldfarb and Idnani (1983), which with an identity Hessian needs only
+least-squares projections on the active normals, starts from the unconstrained minimum (here
+infeasible by construction) and adds the most violated row per iteration; it ends in a finite
+number of iterations, or proves (2) infeasible. No extra dependency; see docs/space.md for
+why not a general QP solver.
+
+`scale_step` is the jogs' alternative to (2): the step shortened along its own direction,
+s dq with the largest s in [0, 1] that meets (1) and the box. A jog pressed into a wall then
+slows and stops there, instead of keeping the feasible part of its motion (sliding along
+the wall); while every pair is at least d_s apart, s = 0 meets (1).
+
+`clearance_null_step` is a use of the redundancy beyond the paper: a self-motion that
+increases the clearance, projected into the null space of the Jacobian as the paper's
+joint-limit avoidance (eq. 21) is, so that the end effector does not move (to first order).
+
+Units: metres, radians; a row per pair, (m, n).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+__all__ = [
+    "DamperRows",
+    "Projection",
+    "clearance_null_step",
+    "damper_rows",
+    "project_step",
+    "satisfied",
+    "scale_step",
+]
+
+FEASIBILITY_TOL = 1e-12
+"""A row counts as satisfied within this [m or rad per tick: the rows' own units]."""
+_MAX_ITERATIONS_PER_ROW = 4
+
+
+class DamperRows(NamedTuple):
+    """The inequalities (1) of one tick: `G @ dq >= b`.
+
+    Attributes:
+        G: (m, n) distance gradients dd/dq [m/m, m/rad].
+        b: (m,) the least allowed change of each distance this tick [m].
+    """
+
+    G: np.ndarray
+    b: np.ndarray
+
+
+class Projection(NamedTuple):
+    """Outcome of `project_step`.
+
+    Attributes:
+        dq: the step (n,); the input array itself when it satisfied (1) (`limited` False).
+        limited: the damper changed the step.
+        feasible: (2) has a solution; False: `dq` is the input, unusable (hold instead).
+    """
+
+    dq: np.ndarray
+    limited: bool
+    feasible: bool
+
+
+def damper_rows(
+    distances_m: np.ndarray,
+    gradients: np.ndarray,
+    influence_m: float,
+    security_m: float,
+    gain_m_per_s: float,
+    dt: float,
+) -> DamperRows:
+    """The rows (1) for the pairs at `distances_m` (m,) with `gradients` (m, n).
+
+    Args:
+        distances_m: each pair's signed distance d [m] (all below `influence_m`).
+        gradients: dd/dq of each pair (m, n).
+        influence_m: d_i [m].
+        security_m: d_s [m], < d_i.
+        gain_m_per_s: xi [m/s].
+        dt: the tick period [s].
+    """
+    d = np.asarray(distances_m, dtype=float)
+    b = -gain_m_per_s * dt * (d - security_m) / (influence_m - security_m)
+    return DamperRows(np.asarray(gradients, dtype=float), b)
+
+
+def satisfied(rows: DamperRows, dq: np.ndarray, tol_m: float = 0.0) -> bool:
+    """Whether `dq` satisfies every row of (1), within `tol_m` [m]."""
+    return bool(np.all(rows.G @ dq >= rows.b - tol_m))
+
+
+def project_step(
+    dq: np.ndarray,
+    rows: DamperRows,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    scale: np.ndarray,
+    task: np.ndarray | None = None,
+) -> Projection:
+    """The step nearest to `dq` that satisfies the damper rows and the box, problem (2).
+
+    Args:
+        dq: the controller's step (n,).
+        rows: the damper rows (1).
+        lo: lower bound of the step (n,).
+        hi: upper bound of the step (n,), >= lo.
+        scale: S, each joint's unit of change (n,) > 0 (its velocity limit x dt).
+        task: A (k, n), the task term of the metric, or None.
+
+    Returns:
+        `dq` itself when it already satisfies (1) (wherever it lies in the box); else the
+        solution of (2), or `feasible` False when (2) has none.
+    """
+    if rows.G.shape[0] == 0 or satisfied(rows, dq):
+        return Projection(dq, False, True)
+    n = dq.shape[0]
+    # (2) in w = L' x, H = L L': rows (C L^-T) w >= c (box rows first, then the damper).
+    H = np.diag(1.0 / scale**2)
+    if task is not None:
+        H += task.T @ task
+    L = np.linalg.cholesky(H)
+    C = np.vstack([np.eye(n), -np.eye(n), rows.G])
+    c = np.concatenate([lo, -hi, rows.b])
+    w = _dual_active_set(L.T @ dq, np.linalg.solve(L, C.T).T, c)
+    if w is None:
+        return Projection(dq, False, False)
+    return Projection(np.linalg.solve(L.T, w), True, True)
+
+
+def _dual_active_set(y0: np.ndarray, C: np.ndarray, c: np.ndarray) -> np.ndarray | None:
+    """argmin 1/2 |y - y0|^2 s.t. C y >= c (Goldfarb and Idnani 1983, Hessian I), or None
+    when infeasible (or, never seen, when the iterations run out)."""
+    y = y0.copy()
+    active: list[int] = []
+    u = np.zeros(0)  # multipliers of the active rows
+    for _ in range(_MAX_ITERATIONS_PER_ROW * C.shape[0]):
+        slack = C @ y - c
+        p = int(np.argmin(slack))
+        if slack[p] >= -FEASIBILITY_TOL:
+            return y
+        u_p = 0.0
+        while True:  # step 2: make row p active, dropping rows whose multiplier would go < 0
+            n_p = C[p]
+            if active:
+                N = C[active].T  # (n, q) active normals
+                r = np.linalg.lstsq(N, n_p, rcond=None)[0]
+                z = n_p - N @ r  # primal direction: n_p projected off the active normals
+            else:
+                r = np.zeros(0)
+                z = n_p
+            zn = float(z @ n_p)
+            s_p = float(n_p @ y - c[p])
+            t2 = -s_p / zn if zn > 1e-14 else np.inf  # full step: row p becomes tight
+            t1, drop = np.inf, -1  # partial step: an active multiplier reaches zero
+            for j, rj in enumerate(r):
+                if rj > 1e-14 and u[j] / rj < t1:
+                    t1, drop = u[j] / rj, j
+            t = min(t1, t2)
+            if not np.isfinite(t):
+                return None  # row p cannot be met with the active rows: (2) is infeasible
+            if np.isfinite(t2):
+                y = y + t * z
+            u = u - t * r
+            u_p += t
+            if t2 <= t1:
+                active.append(p)
+                u = np.append(u, u_p)
+                break
+            del active[drop]
+            u = np.delete(u, drop)
+    return None
+
+
+def scale_step(dq: np.ndarray, rows: DamperRows, lo: np.ndarray, hi: np.ndarray) -> float | None:
+    """The largest s in [0, 1] such that s `dq` satisfies the rows (1) and lo <= s dq <= hi.
+
+    Each row k, s (g_k . dq) >= b_k, and each joint's box bound, is an interval of s; the
+    answer is the upper end of their intersection with [0, 1].
+
+    Args:
+        dq: the controller's step (n,).
+        rows: the damper rows (1).
+        lo: lower bound of the step (n,).
+        hi: upper bound of the step (n,).
+
+    Returns:
+        s, or None when no s in [0, 1] meets every row and bound (a pair below d_s that
+        `dq` does not separate, or a box that excludes the shorter steps).
+    """
+    s_lo, s_hi = 0.0, 1.0
+    rate = rows.G @ dq
+    for a, b in zip(rate, rows.b, strict=True):
+        if a > 0.0:
+            s_lo = max(s_lo, b / a)
+        elif a < 0.0:
+            s_hi = min(s_hi, b / a)
+        elif b > FEASIBILITY_TOL:
+            return None
+    for x, l, h in zip(dq, lo, hi, strict=True):
+        if x > 0.0:
+            s_lo, s_hi = max(s_lo, l / x), min(s_hi, h / x)
+        elif x < 0.0:
+            s_lo, s_hi = max(s_lo, h / x), min(s_hi, l / x)
+        elif not l <= 0.0 <= h:
+            return None
+    return float(s_hi) if s_lo <= s_hi else None
+
+
+def clearance_weights(distances_m: np.ndarray, influence_m: float, security_m: float) -> np.ndarray:
+    """w(d) = ((d_i - d) / (d_i - d_s))^2 for d < d_i, else 0: zero with a zero slope at d_i,
+    1 at d_s, larger below."""
+    x = (influence_m - np.asarray(distances_m, dtype=float)) / (influence_m - security_m)
+    return np.where(x > 0.0, x, 0.0) ** 2
+
+
+def clearance_null_step(
+    J_base: np.ndarray,
+    distances_m: np.ndarray,
+    gradients: np.ndarray,
+    influence_m: float,
+    security_m: float,
+    rate: float,
+    dt: float,
+) -> np.ndarray:
+    """The null-space step that increases the clearance of the pairs within d_i:
+
+        dq_0 = (I - J^+ J) q0_dot dt,    q0_dot = k_c sum_k w(d_k) g_k
+
+    with g_k = dd_k/dq [m/rad] read per metre of lever (a unit lever gives k_c rad/s) and
+    `clearance_weights` w. J^+ is the exact (Moore-Penrose) pseudoinverse, so J dq_0 = 0
+    and the end effector stays where the task step puts it, to first order.
+
+    Args:
+        J_base: the end-effector Jacobian (6, n).
+        distances_m: each pair's distance d [m] (m,).
+        gradients: dd/dq of each pair (m, n).
+        influence_m: d_i [m].
+        security_m: d_s [m], < d_i.
+        rate: k_c [1/s].
+        dt: the tick period [s].
+
+    Returns:
+        dq_0 (n,) [m, rad].
+    """
+    w = clearance_weights(distances_m, influence_m, security_m)
+    q0_dot = rate * (w @ np.asarray(gradients, dtype=float).reshape(len(w), J_base.shape[1]))
+    J = np.asarray(J_base, dtype=float)
+    return (q0_dot - np.linalg.pinv(J) @ (J @ q0_dot)) * dt

@@ -1,0 +1,177 @@
+"""The operator console with its embedded 3D scene, in headless Chromium (software WebGL).
+
+The scene renders in the same page (and the same renderer thread) as the console: these
+tests check that jogging does not depend on that render loop, that a click into the 3D view
+does not silently end keyboard jogging, and that the header's STOP never moves. The effect
+of a jog is read through `GET /api/v1/state` with the test's own client.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+
+import numpy as np
+import pytest
+from playwright.sync_api import TimeoutError as PlaywrightTimeout
+from playwright.sync_api import expect
+
+from cram_teleop.client import Client
+from cram_teleop.testing import CramServer
+
+pytestmark = pytest.mark.browser
+
+STOPPED_WITHIN_S = 0.3
+"""Release of a held key -> the commanded joints stop changing (a safety deadline)."""
+JOG_SPEED_M_S = 0.05
+HOLD_S = 3.0
+DISTANCE_TOLERANCE = 0.10
+"""The issue's acceptance band: 3 s at 0.05 m/s moves 150 mm +- 10 %."""
+VIEWPORT = {"width": 1100, "height": 650}
+
+
+@pytest.fixture(scope="module")
+def scene_server():
+    """`serve --with-drive-sim` with the viser scene (its own: the shared one is headless)."""
+    with CramServer(headless=False) as server:
+        yield server
+
+
+@pytest.fixture(scope="module")
+def console(browser, scene_server):
+    """One console page with its scene loaded and rendering."""
+    context = browser.new_context(viewport=VIEWPORT)
+    pg = context.new_page()
+    pg.set_default_timeout(30_000)
+    expect.set_options(timeout=30_000)
+    errors: list[str] = []
+    pg.on("pageerror", lambda exc: errors.append(str(exc)))
+    # a page whose canvas does not come up (seen rarely on a loaded 2-core machine, while
+    # another page renders in software) is loaded once more before giving up
+    for attempt in (1, 2):
+        pg.goto(f"{scene_server.url}/?token={scene_server.token}", wait_until="domcontentloaded")
+        expect(pg.locator("#link")).to_have_text("online")
+        expect(pg.locator("#scene")).to_be_visible()
+        try:
+            pg.frame_locator("#scene").locator("canvas[data-engine]").wait_for(state="visible")
+            break
+        except PlaywrightTimeout:
+            if attempt == 2:
+                raise
+    expect(pg.locator("#tick")).not_to_have_text("–")
+    try:
+        yield pg
+    finally:
+        context.close()
+    assert errors == [], errors
+
+
+@pytest.fixture
+def page(console, scene_server):
+    """The console, focused, with the server enabled at its start pose and control free."""
+    client = scene_server.reset()
+    console.bring_to_front()
+    console.locator("#frame").focus()
+    console.locator("h1").click()  # the page (not the 3D view) has the keyboard
+    yield console
+    console.keyboard.up("s")
+    client.release_lease()
+
+
+def ee_position(client) -> np.ndarray:
+    return np.array(client.state()["ee"]["position"])
+
+
+def q_command(client) -> np.ndarray:
+    return np.array(client.state()["q_command"])
+
+
+def wait_still(client, timeout: float = 3.0) -> np.ndarray:
+    """The commanded q once it no longer changes (two reads 0.15 s apart)."""
+    deadline = time.monotonic() + timeout
+    q = q_command(client)
+    while time.monotonic() < deadline:
+        time.sleep(0.15)
+        q_next = q_command(client)
+        if np.abs(q_next - q).max() < 1e-7:
+            return q_next
+        q = q_next
+    return q
+
+
+def test_holding_a_key_for_3_s_moves_150_mm_with_the_scene_rendering(page, scene_server):
+    client = scene_server.client
+    assert page.input_value("#linear-scale") == f"{JOG_SPEED_M_S:g}"
+    wait_still(client)
+    p0 = ee_position(client)
+    # the hold as the operator makes it: from pressing to letting go (Playwright returns
+    # from a key event only once the busy page acknowledged it, which can take a while)
+    t0 = time.monotonic()
+    page.keyboard.down("s")  # -x while held
+    time.sleep(max(0.0, t0 + HOLD_S - time.monotonic()))
+    t1 = time.monotonic()
+    page.keyboard.up("s")
+    # release: motion stops within the deadline
+    time.sleep(max(0.0, t1 + STOPPED_WITHIN_S - time.monotonic()))
+    q_a = q_command(client)
+    time.sleep(0.15)
+    q_b = q_command(client)
+    p1 = ee_position(client)
+    assert np.abs(q_b - q_a).max() < 1e-6, f"still moving: {np.abs(q_b - q_a).max():.2e}"
+    expected = JOG_SPEED_M_S * (t1 - t0)
+    moved = p0[0] - p1[0]
+    halted = page.text_content("#message")
+    assert abs(moved - expected) <= DISTANCE_TOLERANCE * expected, (
+        f"moved {moved * 1e3:.1f} mm in {t1 - t0:.2f} s, expected {expected * 1e3:.1f} mm "
+        f"+- 10 %; page says {halted!r}"
+    )
+    assert np.abs(p1[1:] - p0[1:]).max() < 0.1 * expected  # along x only
+
+
+def test_a_click_in_the_3d_view_says_plainly_that_keys_no_longer_jog(page, scene_server):
+    client = scene_server.client
+    banner = page.locator("#keys-paused")
+    expect(banner).to_be_hidden()
+    box = page.locator("#scene").bounding_box()
+    page.mouse.click(box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.6)
+    expect(banner).to_be_visible()
+    expect(banner).to_contain_text("Keyboard jog paused")
+    # the keys now go to the 3D view: no jog, and the page does not claim one
+    wait_still(client)
+    p0 = ee_position(client)
+    page.keyboard.down("s")
+    time.sleep(0.5)
+    page.keyboard.up("s")
+    assert np.abs(ee_position(client) - p0).max() < 1e-4
+    expect(page.locator("#jogging")).to_have_text("idle")
+    # one click on the banner gives the keyboard back to the jog
+    banner.click()
+    expect(banner).to_be_hidden()
+    page.keyboard.down("s")
+    time.sleep(0.5)
+    page.keyboard.up("s")
+    assert p0[0] - ee_position(client)[0] > 0.01
+
+
+def test_stop_does_not_move_when_the_control_line_gets_long(page, scene_server):
+    stop = page.locator("#stop")
+    before = stop.bounding_box()
+    long_name = "operator-" + "x" * 55  # the longest client id the API accepts (64)
+    with Client(scene_server.url, scene_server.token, client_id=long_name) as other:
+        other.take_lease()
+        expect(page.locator("#lease")).to_have_attribute(
+            "title", f"who has control (the lease): {long_name}"
+        )
+        after = stop.bounding_box()
+        other.release_lease()
+    assert after == before, f"STOP moved from {before} to {after}"
+
+
+def test_one_vocabulary_for_control_in_the_console_and_the_scene(page):
+    header = page.locator("header").inner_text()
+    for word in ("Take control", "Release control", "Enable", "STOP"):
+        assert word in header
+    assert not re.search(r"\blease\b", header, re.IGNORECASE)  # one name: "control"
+    scene = page.frame_locator("#scene")
+    for word in ("Take control", "Release control", "Enable", "STOP"):
+        expect(scene.get_by_role("button", name=word, exact=True)).to_have_count(1)
