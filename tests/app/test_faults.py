@@ -7,6 +7,8 @@ within 200 ms of the last command.
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import signal
 import subprocess
@@ -98,11 +100,13 @@ class Observer:
         self.session.close()
 
 
-@pytest.fixture
-def rig():
+@contextlib.contextmanager
+def running_rig(*controller_args: str):
+    """The controller (SCHED_FIFO, as deployed) and the drive as subprocesses, and an Observer;
+    yields (observer, {"controller", "drive", "endpoint"}) once the arm is enabled."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     own = f"tcp/127.0.0.1:{free_port()}"
-    controller = spawn("controller", "--zenoh-listen", endpoint)  # SCHED_FIFO, as deployed
+    controller = spawn("controller", "--zenoh-listen", endpoint, *controller_args)
     obs = Observer(endpoint, listen=own)
     drive = spawn("drive-sim", "--zenoh-connect", endpoint, "--zenoh-connect", own)
     state = {"controller": controller, "drive": drive, "endpoint": endpoint}
@@ -113,6 +117,12 @@ def rig():
     finally:
         obs.close()
         stop_all(state["drive"], state["controller"])
+
+
+@pytest.fixture
+def rig():
+    with running_rig() as r:
+        yield r
 
 
 def move_somewhere(obs: Observer) -> None:
@@ -231,46 +241,101 @@ def test_stop_latches_through_the_bus_and_enable_starts_no_motion(rig):
     assert np.ptp(positions, axis=0).max() == 0.0, "the held position must not change"
 
 
+SMALL_SEND_BUFFER_B = 16384
+"""The send buffer the controller's TCP links get in the hung-peer test (Zenoh's
+`transport/link/tcp/so_sndbuf`; Linux doubles it). With the default, autotuned to megabytes,
+a hung peer's commands (about 100 kB/s) take more than half a minute to fill it, so a hang
+of a few seconds never reaches the congestion the test is about."""
+
 HUNG_SUBSCRIBER = """
 import sys, time, zenoh
 conf = zenoh.Config()
 conf.insert_json5("mode", '"peer"')
 conf.insert_json5("connect/endpoints", '["%s"]')
 conf.insert_json5("scouting/multicast/enabled", "false")
+conf.insert_json5("transport/link/tcp", '{so_rcvbuf: 4096}')
 with zenoh.open(conf) as s:
-    sub = s.declare_subscriber("cram/cram/joint/command", lambda sample: time.sleep(10))
+    sub = s.declare_subscriber("%s", lambda sample: time.sleep(10))
     print("ready", flush=True)
     time.sleep(60)
 """
 
 
-def test_a_hung_subscriber_does_not_stretch_the_loop(rig):
-    obs, procs = rig
-    move_somewhere(obs)
+def _tcp_rows() -> dict[tuple[str, str], tuple[int, int]]:
+    """/proc/net/tcp: (local, remote) hex addresses -> (bytes queued to send, socket inode)."""
+    rows = {}
+    with open("/proc/net/tcp") as f:
+        next(f)
+        for line in f:
+            cols = line.split()
+            rows[(cols[1], cols[2])] = (int(cols[4].split(":")[0], 16), int(cols[9]))
+    return rows
+
+
+def queued_to(pid: int) -> int:
+    """Bytes that the other ends of `pid`'s TCP connections on this machine hold in their send
+    queues for it: what the kernel took from them and `pid` has not read (the largest)."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        with contextlib.suppress(OSError):
+            link = os.readlink(f"/proc/{pid}/fd/{fd}")
+            if link.startswith("socket:["):
+                inodes.add(int(link[8:-1]))
+    rows = _tcp_rows()
+    ours = [(local, remote) for (local, remote), (_, ino) in rows.items() if ino in inodes]
+    return max((rows.get((remote, local), (0, 0))[0] for local, remote in ours), default=0)
+
+
+def wait_congested(pid: int, timeout_s: float) -> bool:
+    """Wait until the send queue towards the stopped `pid` is full: non-empty and the same in
+    three readings 0.2 s apart while commands are being published to it (the kernel takes no
+    more, so Zenoh must drop)."""
+    deadline = time.monotonic() + timeout_s
+    last = []
+    while time.monotonic() < deadline:
+        last = [*last[-2:], queued_to(pid)]
+        if len(last) == 3 and last[0] > 0 and len(set(last)) == 1:
+            return True
+        time.sleep(0.2)
+    return False
+
+
+def hung_subscriber(endpoint: str, key: str) -> subprocess.Popen:
     sub = subprocess.Popen(
-        [sys.executable, "-c", HUNG_SUBSCRIBER % procs["endpoint"]],
-        stdout=subprocess.PIPE,
-        text=True,
+        [sys.executable, "-c", HUNG_SUBSCRIBER % (endpoint, key)], stdout=subprocess.PIPE, text=True
     )
-    try:
-        assert sub.stdout.readline().strip() == "ready"
-        # Baseline: the same machine, the subscriber alive. The loop statistics cover the
-        # last 2000 ticks (4 s at 500 Hz); wait for a window that is all "before".
-        time.sleep(4.2)
-        before = obs.client.status["loop"]
-        os.kill(sub.pid, signal.SIGSTOP)  # hung: its socket fills up, nobody reads it
-        t0 = time.monotonic()
-        time.sleep(4.2)
-        st = obs.first_status_after(t0 + 4.1, lambda s: True)
-        assert st is not None
-        after = st[1]["loop"]
-        # The hung peer must not stretch ticks: the timing stays as it was before it hung.
-        assert after["rate_hz"] == pytest.approx(before["rate_hz"], rel=0.02), (before, after)
-        assert after["period_error_p99_s"] <= before["period_error_p99_s"] + 1e-3, (before, after)
-        with obs.lock:
-            recent = [c for t, c in obs.commands if t > t0 + 1.0]
-        assert len(recent) > 0.8 * after["rate_hz"] * 3.0  # commands kept flowing to the others
-    finally:
-        os.kill(sub.pid, signal.SIGCONT)
-        sub.kill()
-        sub.wait(5)
+    assert sub.stdout.readline().strip() == "ready"
+    return sub
+
+
+def test_a_hung_subscriber_does_not_stretch_the_loop(tmp_path):
+    """A peer that subscribes to the commands and then hangs (its socket full, nobody reading)
+    must not hold up the loop: the commands keep going out to everyone else at the loop rate.
+
+    The test checks that the congestion really happened (the controller's send queue to the
+    hung peer is full) before it counts. It counts the commands sent, by their own stamps, over
+    3 s of congestion. A publisher that blocked on the hung peer (`CongestionControl.BLOCK`
+    waits up to Zenoh's `wait_before_close`, 5 s) would send none. The loop re-phases and loses
+    ticks only when it falls more than `CATCH_UP_S` (0.1 s) behind, which this machine's own
+    stalls can cause now and then; 80 % allows those and no blocking at all.
+    """
+    config = tmp_path / "zenoh.json5"
+    config.write_text(
+        json.dumps({"transport": {"link": {"tcp": {"so_sndbuf": SMALL_SEND_BUFFER_B}}}})
+    )
+    with running_rig("--zenoh-config", str(config)) as (obs, procs):
+        move_somewhere(obs)
+        sub = hung_subscriber(procs["endpoint"], "cram/cram/joint/command")
+        try:
+            os.kill(sub.pid, signal.SIGSTOP)  # hung: its socket fills up, nobody reads it
+            assert wait_congested(sub.pid, 10.0), "the hung peer's socket never filled"
+            t0 = time.monotonic()
+            time.sleep(3.0)
+            sent = obs.commands_after(t0)
+            rate_hz = obs.client.status["loop"]["rate_setpoint_hz"]
+            assert len(sent) >= 0.8 * rate_hz * 3.0, f"{len(sent)} commands in 3 s"
+            assert queued_to(sub.pid) > 0, "still congested at the end"
+        finally:
+            os.kill(sub.pid, signal.SIGCONT)
+            sub.kill()
+            sub.wait(5)
