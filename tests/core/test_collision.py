@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 import pytest
+from tiny_robots import SLIDER
 
 from cram_teleop.core import collision, description
 from cram_teleop.core.collision import CollisionChecker, StartInCollision
@@ -206,23 +207,6 @@ def test_self_pairs_skip_adjacent_bodies_only(cram):
 
 # --- closed forms on tiny robots ---------------------------------------------------------
 
-SLIDER = """<?xml version="1.0"?>
-<robot name="slider">
-  <link name="base"/>
-  <joint name="j1" type="prismatic">
-    <parent link="base"/><child link="carriage"/><axis xyz="1 0 0"/>
-    <limit lower="-1" upper="1" velocity="1" effort="1"/>
-  </joint>
-  <link name="carriage"/>
-  <joint name="j2" type="prismatic">
-    <parent link="carriage"/><child link="ball"/><axis xyz="0 1 0"/>
-    <limit lower="-1" upper="1" velocity="1" effort="1"/>
-  </joint>
-  <link name="ball">
-    <collision><origin xyz="0 0.1 0"/><geometry><sphere radius="0.05"/></geometry></collision>
-  </link>
-</robot>
-"""
 
 ARM = """<?xml version="1.0"?>
 <robot name="arm">

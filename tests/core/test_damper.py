@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog, nnls
+from tiny_robots import SLIDER
 
 from cram_teleop.core import collision
 from cram_teleop.core.collision import CollisionChecker
@@ -24,23 +25,6 @@ from cram_teleop.core.robot import load_robot
 
 D_I, D_S, XI, DT = 0.05, 0.005, 0.25, 0.002
 
-SLIDER = """<?xml version="1.0"?>
-<robot name="slider">
-  <link name="base"/>
-  <joint name="j1" type="prismatic">
-    <parent link="base"/><child link="carriage"/><axis xyz="1 0 0"/>
-    <limit lower="-1" upper="1" velocity="1" effort="1"/>
-  </joint>
-  <link name="carriage"/>
-  <joint name="j2" type="prismatic">
-    <parent link="carriage"/><child link="ball"/><axis xyz="0 1 0"/>
-    <limit lower="-1" upper="1" velocity="1" effort="1"/>
-  </joint>
-  <link name="ball">
-    <collision><origin xyz="0 0.1 0"/><geometry><sphere radius="0.05"/></geometry></collision>
-  </link>
-</robot>
-"""
 WALL = """<?xml version="1.0"?>
 <robot name="env">
   <link name="root"/>
