@@ -99,20 +99,41 @@ def wait_still(client, timeout: float = 3.0) -> np.ndarray:
     return q
 
 
+KEY_TIMES_JS = """() => {
+  window.__keyTimes = {down: null, up: null};
+  // capture phase on the window: before the console's own handlers, stamped with the wall
+  // clock the test shares (Date.now() is this machine's clock)
+  window.addEventListener("keydown", (e) => {
+    if (e.code === "KeyS" && window.__keyTimes.down === null) window.__keyTimes.down = Date.now();
+  }, true);
+  window.addEventListener("keyup", (e) => {
+    if (e.code === "KeyS") window.__keyTimes.up = Date.now();
+  }, true);
+}"""
+
+
 def test_holding_a_key_for_3_s_moves_150_mm_with_the_scene_rendering(page, scene_server):
+    """The hold and the release are timed where the operator's keys arrive: at the page.
+
+    Playwright returns from a key event only once the busy page has taken it, which on a
+    loaded machine can be a few hundred ms after the call; the test's own clock around the
+    call would charge that to the product. The page stamps both events (`KEY_TIMES_JS`), and
+    the 0.3 s stop deadline and the 150 mm run from those stamps: what they cover is the
+    console's path (page, worker, WebSocket, server, bus, controller) and the braking.
+    """
     client = scene_server.client
     assert page.input_value("#linear-scale") == f"{JOG_SPEED_M_S:g}"
     wait_still(client)
     p0 = ee_position(client)
-    # the hold as the operator makes it: from pressing to letting go (Playwright returns
-    # from a key event only once the busy page acknowledged it, which can take a while)
-    t0 = time.monotonic()
+    page.evaluate(KEY_TIMES_JS)
     page.keyboard.down("s")  # -x while held
-    time.sleep(max(0.0, t0 + HOLD_S - time.monotonic()))
-    t1 = time.monotonic()
+    down_s = page.evaluate("() => window.__keyTimes.down") / 1e3
+    time.sleep(max(0.0, down_s + HOLD_S - time.time()))
     page.keyboard.up("s")
+    up_s = page.evaluate("() => window.__keyTimes.up") / 1e3
+    t0, t1 = down_s, up_s
     # release: motion stops within the deadline
-    time.sleep(max(0.0, t1 + STOPPED_WITHIN_S - time.monotonic()))
+    time.sleep(max(0.0, up_s + STOPPED_WITHIN_S - time.time()))
     q_a = q_command(client)
     time.sleep(0.15)
     q_b = q_command(client)
