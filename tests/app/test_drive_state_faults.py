@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from test_faults import Observer, stop_all
+from test_faults import Observer, assert_latched_for, stop_all
 
 from cram_teleop.adapters import wire
 from cram_teleop.adapters.bus import keys
@@ -63,22 +63,6 @@ def enable(obs: Observer, timeout: float = 10.0) -> dict:
         if st is not None:
             return st
     raise AssertionError(f"did not enable: {obs.client.status}")
-
-
-def assert_latched_for(obs: Observer, hit: tuple[float, dict], st: dict, code: str, s_: float):
-    """Every status the controller sent from `hit` (the first with `code`) until `s_` seconds
-    of its own ticks after `st` has `code` and is not enabled."""
-    rate_hz = st["loop"]["rate_setpoint_hz"]
-    until = st["tick"] + math.ceil(s_ * rate_hz)
-    last = obs.client.wait_status(lambda s: s["tick"] >= until, 10 * s_ + 5)
-    assert last is not None, "the controller sent no status for the latch to be judged on"
-    with obs.lock:
-        seen = [s for t, s in obs.statuses if t >= hit[0] and s["tick"] <= until]
-    assert seen and seen[-1]["tick"] >= st["tick"]
-    wrong = [
-        (s["tick"], s["code"], s["enabled"]) for s in seen if s["code"] != code or s["enabled"]
-    ]
-    assert not wrong, wrong[:5]
 
 
 def log_size(log: Path) -> int:

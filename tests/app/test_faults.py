@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -94,10 +95,60 @@ class Observer:
         with self.lock:
             return [c for _, c in self.commands if c.stamp_ns >= wall_t0_ns]
 
+    def wait_commands_after(
+        self, t0: float, n: int = 1, pred=lambda c: True, timeout: float = 5.0
+    ) -> list[wire.JointCommand]:
+        """`commands_after(t0)` that satisfy `pred`, once there are `n` of them (or at the
+        timeout: then what there is). Waits for the commands rather than for a fixed time, so
+        that a stall of this process or of the controller only makes the wait longer."""
+        deadline = time.monotonic() + timeout
+        while True:
+            got = [c for c in self.commands_after(t0) if pred(c)]
+            if len(got) >= n or time.monotonic() > deadline:
+                return got
+            time.sleep(0.005)
+
+    def last_state(self) -> wire.JointState | None:
+        """The state with the newest send stamp received so far (None: none)."""
+        with self.lock:
+            return max((s for _, s in self.states), key=lambda s: s.stamp_ns, default=None)
+
     def close(self) -> None:
         self.bus.close()
         self.client.close()
         self.session.close()
+
+
+def wall_minus_monotonic_s() -> float:
+    """This machine's wall clock minus its monotonic clock [s] (both system-wide: the
+    controller's status `time` is the monotonic clock, message stamps are the wall clock).
+    Read between two monotonic readings at most 1 ms apart, so that a stall of this process
+    in between cannot skew it by more than that."""
+    while True:
+        m0 = time.monotonic_ns()
+        w = time.time_ns()
+        m1 = time.monotonic_ns()
+        if m1 - m0 < 1_000_000:
+            return (w - (m0 + m1) / 2) / 1e9
+
+
+def assert_latched_for(obs: Observer, hit: tuple[float, dict], st: dict, code: str, s_: float):
+    """Every status the controller sent from `hit` (the first with `code`) until `s_` seconds
+    of its own ticks after `st` has `code` and is not enabled. Judged on the controller's
+    clock (its tick count), not on one reading of the client: a pause of this test process
+    delays the statuses, and the client then says CONTROLLER_LOST, which is about the link,
+    not about the latch."""
+    rate_hz = st["loop"]["rate_setpoint_hz"]
+    until = st["tick"] + math.ceil(s_ * rate_hz)
+    last = obs.client.wait_status(lambda s: s["tick"] >= until, 10 * s_ + 5)
+    assert last is not None, "the controller sent no status for the latch to be judged on"
+    with obs.lock:
+        seen = [s for t, s in obs.statuses if t >= hit[0] and s["tick"] <= until]
+    assert seen and seen[-1]["tick"] >= st["tick"]
+    wrong = [
+        (s["tick"], s["code"], s["enabled"]) for s in seen if s["code"] != code or s["enabled"]
+    ]
+    assert not wrong, wrong[:5]
 
 
 @contextlib.contextmanager
@@ -143,11 +194,19 @@ def test_drive_fault_is_detected_within_100ms_and_motion_stops(rig, fault):
     os.kill(procs["drive"].pid, fault)
     hit = obs.first_status_after(t_fault, lambda s: s["code"] == "DRIVE_LOST")
     assert hit is not None, "no DRIVE_LOST"
-    latency = hit[0] - t_fault
-    assert latency <= 0.100, f"DRIVE_LOST after {latency * 1e3:.0f} ms"
-    time.sleep(0.2)
-    later = obs.commands_after(hit[0] + 0.01)
-    assert later, "the controller keeps publishing (hold commands)"
+    later = obs.wait_commands_after(hit[0] + 0.01, n=20)
+    assert len(later) >= 20, "the controller keeps publishing (hold commands)"
+    # The latency on the product's own clocks: from the drive's last state (its send stamp,
+    # no later than the fault) to the controller's clock at the tick of the first status
+    # that says DRIVE_LOST. A stall of this test process delays when it *sees* that status,
+    # which is not the controller's latency (with this process's clock, the 100 ms bound
+    # left about 20 ms for the SIGSTOP case, whose detection takes the 80 ms drive timeout).
+    # A last state this process has not received (still in flight) only makes it longer.
+    last_state = obs.last_state()
+    assert last_state is not None and last_state.stamp_ns / 1e9 < time.time()
+    t_last_state = last_state.stamp_ns / 1e9 - wall_minus_monotonic_s()
+    latency = hit[1]["time"] - t_last_state
+    assert 0.0 <= latency <= 0.100, f"DRIVE_LOST {latency * 1e3:.0f} ms after the last state"
     for cmd in later:
         assert not cmd.flags & wire.Flags.ENABLED
         assert np.all(cmd.velocity == 0.0)
@@ -171,21 +230,23 @@ def test_drive_back_needs_re_enable_and_does_not_jump(rig):
     procs["drive"] = spawn("drive-sim", "--zenoh-connect", procs["endpoint"])  # controller only
     back = obs.first_status_after(lost[0], lambda s: s["drive_connected"], timeout=15)
     assert back is not None
-    time.sleep(0.5)
-    st = obs.client.status
-    assert st["code"] == "DRIVE_LOST" and not st["enabled"], "no motion until re-enable"
+    # no motion until re-enable: every status over half a second of the controller's ticks
+    # after the drive is back says DRIVE_LOST, not enabled (not one read of the client, which
+    # says CONTROLLER_LOST after a stall of this process)
+    assert_latched_for(obs, back, back[1], "DRIVE_LOST", 0.5)
     for cmd in obs.commands_after(back[0]):
         assert not cmd.flags & wire.Flags.ENABLED
     t_enable = time.monotonic()
     obs.client.enable("test")
     enabled = obs.first_status_after(t_enable, lambda s: s["enabled"])
     assert enabled is not None
-    time.sleep(0.3)
-    measured = np.array(obs.client.status["q_measured"])
-    first = next(c for c in obs.commands_after(t_enable) if c.flags & wire.Flags.ENABLED)
-    # the first enabled command starts where the drive is, not at the old target
-    assert np.abs(first.position - measured).max() < 1e-3
-    assert obs.client.status["target"] is None
+    first = obs.wait_commands_after(t_enable, pred=lambda c: c.flags & wire.Flags.ENABLED)
+    assert first, "no enabled command after the enable"
+    first = min(first, key=lambda c: c.stamp_ns)
+    # the first enabled command starts where the drive is (the arm held still since it came
+    # back, so the enabling status's measurement is where it is), not at the old target
+    assert np.abs(first.position - np.array(enabled[1]["q_measured"])).max() < 1e-3
+    assert enabled[1]["target"] is None
 
 
 def test_controller_killed_drive_stops_within_200ms(rig):
@@ -194,25 +255,32 @@ def test_controller_killed_drive_stops_within_200ms(rig):
     time.sleep(0.3)
     procs["controller"].kill()
     procs["controller"].wait(5)
-    with obs.lock:
-        last_cmd_t = obs.commands[-1][0]
+    # Judged on the product's own stamps: the controller's last command (its send stamp)
+    # and the drive's first state that reports the watchdog stop at rest. With the times this
+    # process received them, a stall of this process between the two counted as the
+    # drive's. A last command still in flight to this process only makes it look longer.
     deadline = time.monotonic() + 2.0
-    stopped_at = None
-    while time.monotonic() < deadline and stopped_at is None:
+    stopped = None
+    while time.monotonic() < deadline and stopped is None:
         with obs.lock:
-            for t, s in obs.states:
-                if (
-                    t > last_cmd_t
+            last_cmd_ns = max(c.stamp_ns for _, c in obs.commands)
+            stopped = min(
+                (
+                    s
+                    for _, s in obs.states
+                    if s.stamp_ns > last_cmd_ns
                     and s.flags & wire.Flags.WATCHDOG_STOP
                     and np.all(s.velocity == 0)
-                ):
-                    stopped_at = t
-                    break
+                ),
+                key=lambda s: s.stamp_ns,
+                default=None,
+            )
         time.sleep(0.01)
-    assert stopped_at is not None, "the drive did not stop by itself"
-    assert stopped_at - last_cmd_t <= 0.200, (
-        f"stopped {1e3 * (stopped_at - last_cmd_t):.0f} ms after"
-    )
+    assert stopped is not None, "the drive did not stop by itself"
+    with obs.lock:
+        last_cmd_ns = max(c.stamp_ns for _, c in obs.commands)
+    stopped_after_s = (stopped.stamp_ns - last_cmd_ns) / 1e9
+    assert stopped_after_s <= 0.200, f"stopped {1e3 * stopped_after_s:.0f} ms after"
 
 
 def test_stop_latches_through_the_bus_and_enable_starts_no_motion(rig):
@@ -232,7 +300,7 @@ def test_stop_latches_through_the_bus_and_enable_starts_no_motion(rig):
     assert st is not None and st["target"] is None
     t0 = time.monotonic()
     time.sleep(0.3)
-    after = obs.commands_after(t0)
+    after = obs.wait_commands_after(t0, n=2)
     assert len(after) >= 2, f"{len(after)} commands arrived after the enable (two to compare)"
     assert all(c.flags & wire.Flags.ENABLED for c in after)
     moving = [c for c in after if np.any(c.velocity != 0)]
