@@ -101,6 +101,7 @@ class Rig:
         bus.on_state(self._on_state)
         bus.watch_alive("drive", self._on_alive)
         self.last_seq = 0
+        self.sent: list[tuple[int, int]] = []
 
     def _on_state(self, state: JointState) -> None:
         with self._lock:
@@ -119,18 +120,37 @@ class Rig:
             return [s for s in self.states if s.stamp_ns >= stamp_ns]
 
     def send(self, q, flags, seconds: float, rate_hz: float = 200.0) -> int:
-        """Publish commands for `seconds`; returns the stamp [ns] right after the last one."""
+        """Publish commands for `seconds`; returns the stamp [ns] right after the last one.
+
+        `sent` holds, per command, the wall clock [ns] read right before and right after the
+        publish: the command's own stamp lies between. A bound that a stall of this process
+        must not break is judged on the side of the bracket that the stall can only make
+        easier (a lower bound on a delay from the stamp before, an upper bound from the one
+        after)."""
         period = 1.0 / rate_hz
         end = time.perf_counter() + seconds
         next_t = time.perf_counter()
+        self.sent = []
         while True:
             q_now = q(time.perf_counter()) if callable(q) else q
+            before = time.time_ns()
             self.last_seq = self.bus.publish_command(q_now, ZERO, flags)
             stamp = time.time_ns()
+            self.sent.append((before, stamp))
             next_t += period
             if next_t > end:
                 return stamp
             time.sleep(max(0.0, next_t - time.perf_counter()))
+
+    def first_state_after(self, stamp_ns: int, pred, timeout: float = 5.0) -> JointState | None:
+        """The first state (by its stamp) sent after `stamp_ns` that satisfies `pred`, waited
+        for (a stall of this process or of the drive only makes the wait longer)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            got = [s for s in self.since(stamp_ns) if pred(s)]
+            if got or time.monotonic() > deadline:
+                return min(got, key=lambda s: s.stamp_ns) if got else None
+            time.sleep(0.005)
 
     def reset(self) -> None:
         """Release any latch and settle at the straight pose."""
@@ -206,7 +226,10 @@ def test_follows_commands(rig):
     target[2] = 0.3
     target[5] = -0.2
     rig.send(target, Flags.ENABLED, 0.6)
-    state = rig.latest()
+    # the state the drive sent right after the last command (not the newest this process has
+    # received by now: after a stall of the drive or of this process that one is older)
+    state = rig.first_state_after(rig.sent[-1][1], lambda s: True)
+    assert state is not None
     np.testing.assert_allclose(state.position, target, atol=1e-3)
     assert state.flags & Flags.ENABLED
     assert not state.flags & (Flags.WATCHDOG_STOP | Flags.COMMAND_REJECTED | Flags.STOP_LATCHED)
@@ -223,16 +246,21 @@ def test_watchdog_stops_the_drive_when_commands_stop(rig):
         q[3] = 0.4 * (t - t0)
         return q
 
-    last_stamp = rig.send(moving, Flags.ENABLED, 0.4)
-    time.sleep(0.4)
-    after = rig.since(last_stamp - 5 * MS)
+    rig.send(moving, Flags.ENABLED, 0.4)
+    before_last, after_last = rig.sent[-1]  # the last command's stamp lies between
+    stopped = rig.first_state_after(
+        before_last, lambda s: s.flags & Flags.WATCHDOG_STOP and not s.velocity.any()
+    )
+    assert stopped is not None, "the drive did not stop by itself"
+    after = rig.since(before_last - 5 * MS)
     moving_states = [s for s in after if not s.flags & Flags.WATCHDOG_STOP]
     assert moving_states and np.abs(moving_states[0].velocity[3]) > 0.1
-    tripped = next(s for s in after if s.flags & Flags.WATCHDOG_STOP)
-    trip_ms = (tripped.stamp_ns - last_stamp) / MS
-    assert 90 <= trip_ms <= 200, f"watchdog after {trip_ms:.0f} ms"
-    stopped = next(s for s in after if s.flags & Flags.WATCHDOG_STOP and not s.velocity.any())
-    stop_ms = (stopped.stamp_ns - last_stamp) / MS
+    tripped = min((s for s in after if s.flags & Flags.WATCHDOG_STOP), key=lambda s: s.stamp_ns)
+    # no earlier than 90 ms after the stamp before the last publish, no later than 200 ms
+    # after the one after it: a stall of this test between the two cannot fail either bound
+    trip_ms = ((tripped.stamp_ns - before_last) / MS, (tripped.stamp_ns - after_last) / MS)
+    assert trip_ms[0] >= 90 and trip_ms[1] <= 200, f"watchdog after {trip_ms} ms"
+    stop_ms = (stopped.stamp_ns - after_last) / MS
     assert stop_ms <= 250, f"standing still {stop_ms:.0f} ms after the last command"
     assert not tripped.flags & Flags.ENABLED
     final = rig.latest()
@@ -246,7 +274,8 @@ def test_stop_flag_latches_until_enabled_without_stop(rig):
     target = Q0.copy()
     target[6] = 0.5
     rig.send(target, Flags.ENABLED | Flags.STOP_LATCHED, 0.2)
-    state = rig.latest()
+    state = rig.first_state_after(rig.sent[-1][1], lambda s: True)  # sent after the last one
+    assert state is not None
     assert state.flags & Flags.STOP_LATCHED and not state.flags & Flags.ENABLED
     np.testing.assert_allclose(state.position, held, atol=1e-6)
     assert state.last_command_seq >= rig.last_seq - 10  # a stop is applied
@@ -275,9 +304,9 @@ def test_stop_flag_latches_until_enabled_without_stop(rig):
 def test_bad_commands_are_rejected_and_the_joints_hold(rig, bad):
     rig.reset()
     last_good_seq = rig.last_seq
-    stamp = time.time_ns()
     rig.send(bad, Flags.ENABLED, 0.2)
-    states = rig.since(stamp)
+    stamp = rig.sent[0][1]  # right after the first bad command went out
+    states = rig.since(rig.sent[0][0])
     first = next(i for i, s in enumerate(states) if s.flags & Flags.COMMAND_REJECTED)
     assert (states[first].stamp_ns - stamp) / MS < 100
     after = states[first:]
