@@ -246,18 +246,6 @@ def test_unreachable_target_answers_unreachable_after_the_stall_and_rests(http, 
     assert all(s["activity"] == "UNREACHABLE" for s in rest)
 
 
-def q_when_still(http, since: float, within: float) -> tuple[np.ndarray, float]:
-    """Poll the commanded q until two samples 50 ms apart agree; (q, seconds after `since`)."""
-    prev = np.array(state(http)["q_command"])
-    while time.monotonic() - since < within:
-        time.sleep(0.05)
-        cur = np.array(state(http)["q_command"])
-        if np.abs(cur - prev).max() < 1e-6:
-            return cur, time.monotonic() - since
-        prev = cur
-    raise AssertionError(f"still moving {within} s after the last heartbeat")
-
-
 def test_stream_twist_moves_and_heartbeat_silence_stops_motion(http, server):
     q0 = np.array(state(http)["q_command"])
     uri = ws_uri(server, token=server.token, client_id="streamer")
@@ -267,16 +255,32 @@ def test_stream_twist_moves_and_heartbeat_silence_stops_motion(http, server):
         for _ in range(8):  # 0.4 s of heartbeats: the server keeps the jog going
             time.sleep(0.05)
             ws.send(json.dumps({"type": "heartbeat"}))
+        # read after the send: a stall of this process in between makes it later, which only
+        # shortens the delay judged below
         last_heartbeat = time.monotonic()
         moving = np.array(state(http)["q_command"])
-        _, stopped_after = q_when_still(http, last_heartbeat, within=2.0)
-        halted = []
-        while not halted:
+        # The stream's states (50 Hz, none dropped: max_queue=None) until 1 s of the
+        # controller's clock after the last heartbeat. The stop is judged on the statuses'
+        # own `time` (the controller's monotonic clock, the same system clock as this
+        # process's), not on when this process polled: a stall of this test no longer
+        # counts as the arm still moving.
+        streamed, halted = [], []
+        deadline = time.monotonic() + 10.0
+        while not (halted and streamed and streamed[-1]["time"] >= last_heartbeat + 1.0):
+            assert time.monotonic() < deadline, "the stream stopped"
             msg = json.loads(ws.recv(timeout=2))
-            halted = [msg] if msg["type"] == "halted" else []
+            if msg["type"] == "state":
+                streamed.append(msg["state"])
+            elif msg["type"] == "halted":
+                halted.append(msg)
     assert np.abs(moving - q0).max() > 1e-3  # it moved while heartbeats came
-    # the watchdog fires at 0.25 s; the rest is deceleration and this loaded test's sampling
-    assert stopped_after < 0.6
+    qs = np.array([s["q_command"] for s in streamed])
+    still = np.abs(qs - qs[-1]).max(axis=1) < 1e-6
+    assert still[-1] and not still.all(), "the stream must show the arm moving, then still"
+    first_still = len(still) - int(np.argmin(still[::-1]))  # first of the still run at the end
+    stopped_after = streamed[first_still]["time"] - last_heartbeat
+    # the watchdog fires at 0.25 s; the rest is deceleration (and the 20 ms stream period)
+    assert stopped_after < 0.6, f"still {stopped_after:.3f} s after the last heartbeat"
     assert "heartbeat" in halted[0]["reason"]
 
 
