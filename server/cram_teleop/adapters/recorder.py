@@ -59,7 +59,6 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import datetime as _dt
 import json
 import logging
 import os
@@ -71,6 +70,7 @@ from pathlib import Path
 from mcap.writer import CompressionType, Writer
 
 from cram_teleop.adapters import recording_channels, recording_foxglove, recording_proto
+from cram_teleop.adapters.recording_files import new_session_path, prune_recordings
 from cram_teleop.adapters.recording_format import (
     FORMAT,
     FORMAT_VERSION,
@@ -141,55 +141,9 @@ the file is closed (it goes into the summary), and the writer closes a chunk at 
 (4 a second): about 8 MB an hour of one file. This many chunks (about 17 min, 2.5 MB of
 index) close the file whatever `max_file_bytes` allows."""
 _MESSAGE_RECORD_BYTES = 31  # an MCAP message record around its data: opcode, length, header
-SESSION_GLOB = "session-*.mcap"
 
 
 # --- writing -------------------------------------------------------------------------------
-
-
-def new_session_path(data_dir: str | Path, when: _dt.datetime | None = None) -> Path:
-    """A new file name in `data_dir` (created if needed): `session-YYYYmmdd-HHMMSS.mcap`,
-    with `-2`, `-3`, ... appended if that name is taken."""
-    data_dir = Path(data_dir)
-    data_dir.mkdir(parents=True, exist_ok=True)
-    when = when or _dt.datetime.now()
-    stem = f"session-{when:%Y%m%d-%H%M%S}"
-    path = data_dir / f"{stem}.mcap"
-    k = 2
-    while path.exists():
-        path = data_dir / f"{stem}-{k}.mcap"
-        k += 1
-    return path
-
-
-def prune_recordings(
-    data_dir: str | Path, budget_bytes: int, keep: Path | None = None
-) -> list[Path]:
-    """Delete the oldest `session-*.mcap` files of `data_dir` (by modification time) until
-    the others (all but `keep`) take at most `budget_bytes`. Returns the deleted paths."""
-    files = []
-    for path in Path(data_dir).glob(SESSION_GLOB):
-        if keep is not None and path == keep:
-            continue
-        with contextlib.suppress(OSError):
-            st = path.stat()
-            files.append((st.st_mtime, path.name, path, st.st_size))
-    files.sort()
-    total = sum(f[3] for f in files)
-    deleted = []
-    for _, _, path, size in files:
-        if total <= budget_bytes:
-            break
-        try:
-            path.unlink()
-        except OSError:
-            log.warning("could not delete the old recording %s", path)
-            continue
-        total -= size
-        deleted.append(path)
-    if deleted:
-        log.info("deleted %d old recording(s) to stay within the disk cap", len(deleted))
-    return deleted
 
 
 class SessionRecorder:
