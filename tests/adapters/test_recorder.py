@@ -202,7 +202,7 @@ def test_every_message_decodes_with_the_schema_in_the_file(tmp_path, encoding):
         reader = make_reader(f)
         summary = reader.get_summary()
         topics = {c.topic for c in summary.channels.values()}
-        tf = {"/tf"} if encoding == "protobuf" else set()
+        tf = {"/tf", "/tf_static"} if encoding == "protobuf" else set()
         assert topics == set(rec_mod.TOPICS.values()) | tf
         classes = {}
         for channel in summary.channels.values():

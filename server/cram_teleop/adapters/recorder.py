@@ -22,8 +22,11 @@ format 2, all JSON). Channels (docs/research.md has the full format):
                    tick, time, reason, source): controller start, stop, enable, drive
                    lost and back, fault, configuration change
 ``/cram/recorder`` a few times a second and at the end: ticks written, dropped, flushed
-``/tf``            format 3, on the ticks a status is due every `status_every`: the link
-                   transforms, ``ee`` and ``target`` (``foxglove.FrameTransforms``, protobuf)
+``/tf_static``     format 3, once at the start of each file: the constant link transforms
+                   (fixed joints) and ``ee`` (``foxglove.FrameTransforms``, protobuf)
+``/tf``            format 3, every `status_every` ticks while the commanded q (by more than
+                   `TF_RESOLUTION`) or the target changes, else every `TF_KEEPALIVE_S`: the
+                   movable joints' transforms and ``target`` (``foxglove.FrameTransforms``)
 =================  ====================================================================
 
 Each file also has the URDF as an attachment ``cram.urdf`` (for Foxglove's 3D panel).
@@ -140,10 +143,25 @@ DEFAULT_MAX_FILE_CHUNKS = 4096
 the file is closed (it goes into the summary), and the writer closes a chunk at every flush
 (4 a second): about 8 MB an hour of one file. This many chunks (about 17 min, 2.5 MB of
 index) close the file whatever `max_file_bytes` allows."""
+TF_KEEPALIVE_S = 1.0
+"""At rest (the commanded q and the target unchanged), `/tf` is written at least this often
+[s], so that a reader starting anywhere in a file has every link's pose within a second."""
+TF_RESOLUTION = 1e-9
+"""`/tf` treats joint motion below this [rad or m] per joint since its last message as rest
+(a controller holding a target flickers q in its last bits for as long as it holds it). A
+link then moves by at most the sum over the joints of this times its distance to the joint
+(CRAM: 12 joints, links within about 1.3 m): about 16 nm, so a link seen through `/tf` is
+that close to where the commanded q puts it (replay uses `/cram/tick`, never `/tf`)."""
 _MESSAGE_RECORD_BYTES = 31  # an MCAP message record around its data: opcode, length, header
 
 
 # --- writing -------------------------------------------------------------------------------
+
+
+def _keepalive_ticks(rate_hz: float, status_every: int) -> int:
+    """The most ticks between two `/tf` messages: the largest multiple of `status_every`
+    (the ticks `/tf` can be written on) within `TF_KEEPALIVE_S`, at least `status_every`."""
+    return max(1, int(TF_KEEPALIVE_S * rate_hz) // status_every) * status_every
 
 
 class SessionRecorder:
@@ -236,7 +254,10 @@ class SessionRecorder:
         self._robot = robot
         self._urdf = recording_foxglove.urdf_text(robot)  # attached to every file
         self._tf = recording_foxglove.RobotTransforms(
-            FrameTree(controller.robot.model), controller.robot.ee_frame
+            FrameTree(controller.robot.model),
+            controller.robot.ee_frame,
+            keepalive_ticks=_keepalive_ticks(controller.config.rate_hz, self._status_every),
+            resolution=TF_RESOLUTION,
         )
         self._source = source
         self._notes = dict(notes or {})
@@ -318,8 +339,11 @@ class SessionRecorder:
         if self._proto:
             data = recording_proto.descriptor_set(recording_foxglove.frame_transforms_schema())
             schema = self._writer.register_schema(recording_foxglove.SCHEMA_NAME, "protobuf", data)
-            tf = self._writer.register_channel(recording_foxglove.TOPIC, "protobuf", schema)
-            self._channels["tf"] = tf
+            for key, topic in (
+                ("tf_static", recording_foxglove.STATIC_TOPIC),
+                ("tf", recording_foxglove.TOPIC),
+            ):
+                self._channels[key] = self._writer.register_channel(topic, "protobuf", schema)
         from cram_teleop import __version__
 
         ctrl = self._controller
@@ -344,6 +368,9 @@ class SessionRecorder:
         msg = {"tick": tick, "config_version": self._config_written, "config": config.to_json()}
         self._write("config", log_ns, tick, msg)
         self._last_config = config
+        if self._proto:  # each file stands alone: its own constant transforms
+            self._write("tf_static", log_ns, tick, self._tf.static(log_ns))
+            self._tf.new_file()
         self._writer.add_metadata("cram-teleop", {"format": FORMAT, "source": self._source})
         self._flush()
 
@@ -480,7 +507,8 @@ class SessionRecorder:
             if self._status_due(status):
                 data = self._encode_status(status_to_json(status))
                 self._write("status", ns, k, data)
-            if k % self._status_every == 0:  # 50 Hz at 500 Hz: the 3D panel's link poses
+            # the 3D panel's link poses: 50 Hz at 500 Hz while moving, 1 Hz at rest
+            if k % self._status_every == 0 and self._tf.due(k, cmd.position, status.target):
                 self._write("tf", ns, k, self._tf.encode(ns, cmd.position, status))
             self._prev_status = status
         else:

@@ -1,4 +1,5 @@
-"""The recording's `/tf` channel: link transforms on Foxglove's ``foxglove.FrameTransforms``.
+"""The recording's `/tf` and `/tf_static` channels: link transforms on Foxglove's
+``foxglove.FrameTransforms``.
 
 Foxglove's 3D panel places a URDF's links (the ``cram.urdf`` attachment, see
 `cram_teleop.adapters.recorder`) by the transforms of a channel whose schema is one of its
@@ -10,7 +11,8 @@ numbers of Foxglove's published ``.proto`` files (``foxglove/FrameTransforms.pro
 `FrameTransformsEncoder` writes one message with precomputed bytes: each transform is its
 timestamp (the same for all), its two frame names (constant per edge) and 67 bytes of
 translation and rotation (tags and eight doubles at fixed places); the constant edges (fixed
-joints) are packed once.
+joints) are packed once. `RobotTransforms` splits a robot's transforms into the constant ones
+(`/tf_static`, once per file) and the moving ones (`/tf`, at the status rate while they move).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from cram_teleop.core.frame_tree import FrameTree
 
 __all__ = [
     "SCHEMA_NAME",
+    "STATIC_TOPIC",
     "TOPIC",
     "URDF_ATTACHMENT",
     "FrameTransformsEncoder",
@@ -35,6 +38,7 @@ __all__ = [
 
 SCHEMA_NAME = "foxglove.FrameTransforms"
 TOPIC = "/tf"
+STATIC_TOPIC = "/tf_static"
 URDF_ATTACHMENT = "cram.urdf"
 URDF_MEDIA_TYPE = "application/xml"
 
@@ -155,16 +159,30 @@ def urdf_text(robot: dict) -> bytes | None:
 
 
 class RobotTransforms:
-    """The `/tf` message of a tick: every URDF joint's parent -> child link transform at the
-    commanded joint vector (`FrameTree`), the frame ``ee`` (the end-effector frame `ee_frame`,
-    fixed to its link) and ``target`` (the status's target, when there is one) in the root link.
+    """The link transforms of a recording, split as ROS splits ``/tf`` and ``/tf_static``.
+
+    `static` is the message of the constant transforms: every fixed URDF joint's parent ->
+    child link transform and the frame ``ee`` (the end-effector frame `ee_frame`, fixed to
+    its link), written once at the start of each file (`STATIC_TOPIC`). `encode` is the
+    message of a tick (`TOPIC`): every movable joint's parent -> child link transform at the
+    commanded joint vector (`FrameTree`) and ``target`` (the status's target, when there is
+    one) in the root link. `due` says which ticks need one: a transform holds until the next
+    one for the same edge (Foxglove's transform tree, as tf2's), so at rest a message every
+    `keepalive_ticks` is enough for a reader that starts late in a file. "At rest" allows
+    `resolution`: a controller holding a target goes on changing q in its last bits (about
+    1e-17 rad a tick) for as long as it holds it.
 
     Args:
         tree: the robot's joint tree (used from the writer thread only).
         ee_frame: the model's end-effector frame.
+        keepalive_ticks: `due` is true at least every this many ticks, moving or not.
+        resolution: joint motion smaller than this since the last message written is rest
+            [rad or m, per joint].
     """
 
-    def __init__(self, tree: FrameTree, ee_frame: str) -> None:
+    def __init__(
+        self, tree: FrameTree, ee_frame: str, keepalive_ticks: int, resolution: float = 0.0
+    ) -> None:
         self._tree = tree
         link, T_link_ee = tree.anchor(ee_frame)
         fixed = [*tree.fixed, (link, "ee")]
@@ -173,12 +191,42 @@ class RobotTransforms:
             np.vstack((tree.fixed_transforms[1], T_link_ee[1])),
         )
         edges = list(tree.movable)
-        self._with_target = FrameTransformsEncoder([*edges, (tree.root, "target")], fixed, *ft)
-        self._without_target = FrameTransformsEncoder(edges, fixed, *ft)
+        self._static = FrameTransformsEncoder([], fixed, *ft)
+        self._with_target = FrameTransformsEncoder([*edges, (tree.root, "target")])
+        self._without_target = FrameTransformsEncoder(edges)
+        self._keepalive = int(keepalive_ticks)
+        self._resolution = float(resolution)
+        self._last: tuple | None = None
+        self.new_file()
+
+    def new_file(self) -> None:
+        """Forget what was written: the first `due` of a file is true."""
+        self._last = None
+
+    def static(self, stamp_ns: int) -> bytes:
+        """The message of the constant transforms, stamped `stamp_ns` [ns since the epoch]."""
+        return self._static.encode(stamp_ns, np.empty((0, 3)), np.empty((0, 4)))
+
+    def due(self, tick: int, q: np.ndarray, target) -> bool:
+        """Whether tick `tick` (commanded `q` (n,), the status's `target` or None) needs a
+        message: the first of a file, a target other than the last one written, a `q` more
+        than `resolution` from the last one written (in any joint), or `keepalive_ticks`
+        since it; true means the caller writes it (remembered as written)."""
+        target_key = None if target is None else target.position.tobytes() + target.wxyz.tobytes()
+        last = self._last
+        if (
+            last is not None
+            and tick - last[0] < self._keepalive
+            and last[2] == target_key
+            and float(np.abs(q - last[1]).max()) <= self._resolution
+        ):
+            return False
+        self._last = (tick, np.array(q, dtype=float), target_key)
+        return True
 
     def encode(self, stamp_ns: int, q: np.ndarray, status) -> bytes:
-        """The message for commanded `q` (n,) and `status` (its ``target``) at `stamp_ns`
-        [ns since the epoch]."""
+        """The message of the movable transforms for commanded `q` (n,) and `status` (its
+        ``target``) at `stamp_ns` [ns since the epoch]."""
         p, wxyz = self._tree.movable_transforms(q)
         target = status.target
         if target is None:
