@@ -57,13 +57,22 @@ class _Sink:
 
 
 def record_session(
-    path: Path, ticks: int, *, events_at: dict | None = None, after_tick=None, **rec_kw
+    path: Path,
+    ticks: int,
+    *,
+    events_at: dict | None = None,
+    after_tick=None,
+    checker=None,
+    environments_at: dict | None = None,
+    **rec_kw,
 ):
     """A loop with a simulated clock closing on the drive model, recorded to `path`.
 
-    `after_tick(k, recorder)`, if given, is called after every tick k."""
+    `after_tick(k, recorder)`, if given, is called after every tick k; `checker` is the
+    controller's initial environment, `environments_at` {tick: checker or None} those
+    submitted to the loop before a tick."""
     config = ControllerConfig.from_robot(ROBOT)
-    ctrl = Controller(ROBOT, config, HOME)
+    ctrl = Controller(ROBOT, config, HOME, checker=checker)
     clock = {"t": 0.0}
     loop = ControlLoop(ctrl, _Sink(), clock=lambda: clock["t"])
     recorder = SessionRecorder(
@@ -88,6 +97,8 @@ def record_session(
             loop.submit_target(target, "test")
         for ev in events_at.get(k, ()):
             loop.submit_event(ev)
+        if k in (environments_at or {}):
+            loop.submit_environment(environments_at[k])
         cmd, _ = loop.step_once()
         s = drive.step(config.dt, cmd.position, enabled=cmd.enabled, stop=cmd.stop_latched)
         loop.submit_measured(s.position, k)

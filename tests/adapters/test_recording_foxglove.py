@@ -12,7 +12,8 @@ import pytest
 from mcap.reader import make_reader
 from tests.adapters.test_recorder import ROBOT, TARGET_TICK, _protobuf_class, record_session
 
-from cram_teleop.adapters.recorder import TF_RESOLUTION, iter_messages, read_recording
+from cram_teleop.adapters.recorder import iter_messages, read_recording
+from cram_teleop.adapters.recording_foxglove import TF_RESOLUTION
 from cram_teleop.control.controller import Event, EventKind
 from cram_teleop.core import description
 

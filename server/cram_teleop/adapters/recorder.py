@@ -5,29 +5,33 @@ and `/cram/status` in protobuf (`cram_teleop.adapters.recording_channels`) and t
 channels in JSON with JSON Schemas, so Foxglove opens a file as it is (``encoding="json"``:
 format 2, all JSON). Channels (docs/research.md has the full format):
 
-=================  ====================================================================
-``/cram/session``  once, at the start: format version, robot (URDF, its SHA-256, limits),
-                   initial joint vector, ``enable_on_connect``, clock offset
-``/cram/config``   the controller configuration (`ControllerConfig.to_json`) at the start
-                   and after every change, with its ``config_version``
-``/cram/tick``     per tick: the tick time ``now``, the `TickInputs` the controller
-                   consumed (new target / twist / joint jog with receive time and source,
-                   measured state, drive liveliness, events): what replay feeds back; and
-                   the command it produced (position, velocity, flags)
-``/cram/status``   every `status_every` ticks and at every change (format 2: every
-                   tick): `Status.to_json` (target, q, pose, all measures, λ, errors,
-                   code); non-finite numbers become ``null``; its schema is derived
-                   from `Status` (format version 2; version 1 files read the same)
-``/cram/event``    each safety transition when it happens (`Transition.to_json`: kind,
-                   tick, time, reason, source): controller start, stop, enable, drive
-                   lost and back, fault, configuration change
-``/cram/recorder`` a few times a second and at the end: ticks written, dropped, flushed
-``/tf_static``     format 3, once at the start of each file: the constant link transforms
-                   (fixed joints) and ``ee`` (``foxglove.FrameTransforms``, protobuf)
-``/tf``            format 3, every `status_every` ticks while the commanded q (by more than
-                   `TF_RESOLUTION`) or the target changes, else every `TF_KEEPALIVE_S`: the
-                   movable joints' transforms and ``target`` (``foxglove.FrameTransforms``)
-=================  ====================================================================
+=====================  ====================================================================
+``/cram/session``      once, at the start: format version, robot (URDF, its SHA-256, limits),
+                       initial joint vector, ``enable_on_connect``, clock offset
+``/cram/config``       the controller configuration (`ControllerConfig.to_json`) at the start
+                       and after every change, with its ``config_version``
+``/cram/tick``         per tick: the tick time ``now``, the `TickInputs` the controller
+                       consumed (new target / twist / joint jog with receive time and source,
+                       measured state, drive liveliness, events): what replay feeds back; and
+                       the command it produced (position, velocity, flags)
+``/cram/status``       every `status_every` ticks and at every change (format 2: every
+                       tick): `Status.to_json` (target, q, pose, all measures, λ, errors,
+                       code); non-finite numbers become ``null``; its schema is derived
+                       from `Status` (format version 2; version 1 files read the same)
+``/cram/event``        each safety transition when it happens (`Transition.to_json`: kind,
+                       tick, time, reason, source): controller start, stop, enable, drive
+                       lost and back, fault, configuration change
+``/cram/environment``  the environment in force (name, URDF text; null without one) at
+                       the start of each file and after every change, with its
+                       ``environment_version``
+``/cram/recorder``     a few times a second and at the end: ticks written, dropped, flushed
+``/tf_static``         format 3, once at the start of each file: the constant link transforms
+                       (fixed joints) and ``ee`` (``foxglove.FrameTransforms``, protobuf)
+``/tf``                format 3, every `status_every` ticks while the commanded q or the
+                       target changes (`recording_foxglove.RobotTransforms.due`), else
+                       every second: the movable joints' transforms and ``target``
+                       (``foxglove.FrameTransforms``)
+=====================  ====================================================================
 
 Each file also has the URDF as an attachment ``cram.urdf`` (for Foxglove's 3D panel).
 
@@ -143,25 +147,10 @@ DEFAULT_MAX_FILE_CHUNKS = 4096
 the file is closed (it goes into the summary), and the writer closes a chunk at every flush
 (4 a second): about 8 MB an hour of one file. This many chunks (about 17 min, 2.5 MB of
 index) close the file whatever `max_file_bytes` allows."""
-TF_KEEPALIVE_S = 1.0
-"""At rest (the commanded q and the target unchanged), `/tf` is written at least this often
-[s], so that a reader starting anywhere in a file has every link's pose within a second."""
-TF_RESOLUTION = 1e-9
-"""`/tf` treats joint motion below this [rad or m] per joint since its last message as rest
-(a controller holding a target flickers q in its last bits for as long as it holds it). A
-link then moves by at most the sum over the joints of this times its distance to the joint
-(CRAM: 12 joints, links within about 1.3 m): about 16 nm, so a link seen through `/tf` is
-that close to where the commanded q puts it (replay uses `/cram/tick`, never `/tf`)."""
 _MESSAGE_RECORD_BYTES = 31  # an MCAP message record around its data: opcode, length, header
 
 
 # --- writing -------------------------------------------------------------------------------
-
-
-def _keepalive_ticks(rate_hz: float, status_every: int) -> int:
-    """The most ticks between two `/tf` messages: the largest multiple of `status_every`
-    (the ticks `/tf` can be written on) within `TF_KEEPALIVE_S`, at least `status_every`."""
-    return max(1, int(TF_KEEPALIVE_S * rate_hz) // status_every) * status_every
 
 
 class SessionRecorder:
@@ -250,14 +239,17 @@ class SessionRecorder:
         self._tick_encoder = recording_channels.TickEncoder(len(controller.q), json_default)
         self._status_schema = recording_channels.status_schema(Status)
         self._encode_status = recording_proto.compile_encoder(self._status_schema)
+        self._status_rows = recording_channels.status_row_keys(Status)
         self._controller = controller
         self._robot = robot
         self._urdf = recording_foxglove.urdf_text(robot)  # attached to every file
         self._tf = recording_foxglove.RobotTransforms(
             FrameTree(controller.robot.model),
             controller.robot.ee_frame,
-            keepalive_ticks=_keepalive_ticks(controller.config.rate_hz, self._status_every),
-            resolution=TF_RESOLUTION,
+            keepalive_ticks=recording_foxglove.keepalive_ticks(
+                controller.config.rate_hz, self._status_every
+            ),
+            resolution=recording_foxglove.TF_RESOLUTION,
         )
         self._source = source
         self._notes = dict(notes or {})
@@ -273,6 +265,8 @@ class SessionRecorder:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._config_version = 0
+        self._environment_version = 0  # the newest environment_version seen by on_tick
+        self._last_environment = (0, controller.environment)  # (version, in force) written
         self._config_written = 0  # config_version of the newest configuration written
         self._closed = False
         self._file = None
@@ -368,6 +362,7 @@ class SessionRecorder:
         msg = {"tick": tick, "config_version": self._config_written, "config": config.to_json()}
         self._write("config", log_ns, tick, msg)
         self._last_config = config
+        self._write_environment(log_ns, tick)
         if self._proto:  # each file stands alone: its own constant transforms
             self._write("tf_static", log_ns, tick, self._tf.static(log_ns))
             self._tf.new_file()
@@ -442,6 +437,9 @@ class SessionRecorder:
         if status.config_version != self._config_version:  # never dropped: replay needs it
             self._config_version = status.config_version
             q.append(("config", status, self._controller.config))
+        if status.environment_version != self._environment_version:  # never dropped either
+            self._environment_version = status.environment_version
+            q.append(("environment", status, self._controller.environment))
         if len(q) >= self._max:
             if not self._block:
                 self.dropped_ticks += 1
@@ -495,6 +493,11 @@ class SessionRecorder:
             self._write("config", self._log_ns(status.time), status.tick, msg)
             self._last_config, self._config_written = config, status.config_version
             return
+        if item[0] == "environment":
+            _, status, environment = item
+            self._last_environment = (status.environment_version, environment)
+            self._write_environment(self._log_ns(status.time), status.tick)
+            return
         if item[0] == "event":
             t = item[1]
             self._write("event", self._log_ns(t.time), t.tick, finite_json(t.to_json()))
@@ -505,7 +508,8 @@ class SessionRecorder:
         if self._proto:
             self._write("tick", ns, k, self._tick_encoder.encode(k, status.time, cmd, inputs))
             if self._status_due(status):
-                data = self._encode_status(status_to_json(status))
+                d = recording_channels.status_to_proto(status_to_json(status), self._status_rows)
+                data = self._encode_status(d)
                 self._write("status", ns, k, data)
             # the 3D panel's link poses: 50 Hz at 500 Hz while moving, 1 Hz at rest
             if k % self._status_every == 0 and self._tf.due(k, cmd.position, status.target):
@@ -523,6 +527,17 @@ class SessionRecorder:
         self.written_ticks += 1
         self._last_tick = k
         self._last_q = cmd.position
+
+    def _write_environment(self, log_ns: int, tick: int) -> None:
+        """`/cram/environment`: the environment in force (its URDF: what rebuilds it)."""
+        version, env = self._last_environment
+        msg = {
+            "tick": tick,
+            "environment_version": version,
+            "name": None if env is None else env.name,
+            "urdf": None if env is None else env.urdf,
+        }
+        self._write("environment", log_ns, tick, msg)
 
     def _status_due(self, status: Status) -> bool:
         """Format 3: every `status_every` ticks, the first of a file, and every change."""

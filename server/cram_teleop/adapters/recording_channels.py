@@ -33,7 +33,15 @@ from cram_teleop.adapters.recording_proto import (
 from cram_teleop.control.messages import Command, TickInputs
 from cram_teleop.control.status import Shape, Status, status_wire
 
-__all__ = ["TickEncoder", "status_from_proto", "status_schema", "tick_from_proto", "tick_schema"]
+__all__ = [
+    "TickEncoder",
+    "status_from_proto",
+    "status_row_keys",
+    "status_schema",
+    "status_to_proto",
+    "tick_from_proto",
+    "tick_schema",
+]
 
 
 # --- the channels' schemas -----------------------------------------------------------------
@@ -108,6 +116,9 @@ def tick_schema() -> Schema:
     return Schema("Tick", {m.name: m for m in _TICK_MESSAGES}, {})
 
 
+_ROW = "values"  # the one field of a row message: a list of lists' inner list
+
+
 def _status_type(wf, messages: dict, enums: dict) -> tuple[str, bool]:
     """(protobuf type, repeated) of one `WireField`, adding nested types to the dicts."""
     j = wf.json
@@ -126,7 +137,11 @@ def _status_type(wf, messages: dict, enums: dict) -> tuple[str, bool]:
     origin = typing.get_origin(j)
     if origin is list:
         (item,) = typing.get_args(j)
-        t, _ = _status_type(type(wf)(wf.key, item), messages, enums)
+        t, rep = _status_type(type(wf)(wf.key, item), messages, enums)
+        if rep:  # protobuf has no list of lists: each row a message (`_ROW`)
+            name = "".join(p.capitalize() for p in wf.key.split("_")) + "Row"
+            messages[name] = _msg(name, (_ROW, 1, t, True))
+            return name, True
         return t, True
     if origin is dict:
         key, value = typing.get_args(j)
@@ -286,6 +301,47 @@ def tick_from_proto(d: dict) -> dict:
     return {"tick": d["tick"], "now": d["now"], "inputs": inputs, "command": d["command"]}
 
 
+def _list_of_lists(fields) -> dict[str, Any]:
+    """{key: None, or the same for a nested Shape} of the list-of-lists keys of `fields`."""
+    out: dict[str, Any] = {}
+    for wf in fields:
+        if isinstance(wf.json, Shape):
+            if inner := _list_of_lists(wf.json.fields):
+                out[wf.key] = inner
+        elif typing.get_origin(wf.json) is list:
+            (item,) = typing.get_args(wf.json)
+            if typing.get_origin(item) is list:
+                out[wf.key] = None
+    return out
+
+
+def _rows(d: dict | None, keys: dict, wrap: bool) -> dict | None:
+    """`d` with its lists of lists as row messages (`wrap`) or back; a copy where changed."""
+    if d is None or not keys:
+        return d
+    d = dict(d)
+    for k, inner in keys.items():
+        v = d.get(k)
+        if v is None:
+            continue
+        if inner is not None:
+            d[k] = _rows(v, inner, wrap)
+        else:
+            d[k] = [{_ROW: r} for r in v] if wrap else [r[_ROW] for r in v]
+    return d
+
+
+def status_row_keys(cls: type = Status) -> dict[str, Any]:
+    """Where `status_to_proto` finds the lists of lists of `cls`'s JSON form (built once)."""
+    return _list_of_lists(status_wire(cls))
+
+
+def status_to_proto(d: dict, row_keys: dict[str, Any]) -> dict:
+    """`Status.to_json`'s dict in the shape of `status_schema` (its lists of lists, at
+    `status_row_keys`, as row messages: a clearance's two closest points)."""
+    return _rows(d, row_keys, wrap=True)
+
+
 def _nullable_lists(fields) -> dict[str, Any]:
     """{key: None or the same for a nested Shape} of the nullable list keys of `fields`."""
     out: dict[str, Any] = {}
@@ -313,4 +369,4 @@ def status_from_proto(d: dict, cls: type = Status) -> dict:
     """A decoded `/cram/status` message as `Status.to_json` gives it: an absent nullable list
     (``q_measured`` before the drive reports) is null, not [] (a descriptor has no nulls)."""
     _restore_nulls(d, _nullable_lists(status_wire(cls)))
-    return d
+    return _rows(d, _list_of_lists(status_wire(cls)), wrap=False)

@@ -58,6 +58,7 @@ TOPICS = {
     "status": "/cram/status",
     "recorder": "/cram/recorder",
     "event": "/cram/event",
+    "environment": "/cram/environment",
 }
 
 
@@ -353,6 +354,14 @@ SCHEMAS: dict[str, dict] = {
             "source": {"type": "string"},
         }
     ),
+    "environment": _obj(
+        {
+            "tick": {"type": "integer"},
+            "environment_version": {"type": "integer"},
+            "name": {"type": ["string", "null"]},
+            "urdf": {"type": ["string", "null"]},
+        }
+    ),
     "recorder": _obj(
         {
             "written_ticks": {"type": "integer"},
@@ -371,4 +380,5 @@ SCHEMA_NAMES = {
     "status": "cram.Status",
     "recorder": "cram.RecorderStats",
     "event": "cram.Transition",
+    "environment": "cram.Environment",
 }

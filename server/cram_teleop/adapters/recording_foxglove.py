@@ -28,11 +28,14 @@ from cram_teleop.core.frame_tree import FrameTree
 __all__ = [
     "SCHEMA_NAME",
     "STATIC_TOPIC",
+    "TF_KEEPALIVE_S",
+    "TF_RESOLUTION",
     "TOPIC",
     "URDF_ATTACHMENT",
     "FrameTransformsEncoder",
     "RobotTransforms",
     "frame_transforms_schema",
+    "keepalive_ticks",
     "urdf_text",
 ]
 
@@ -41,6 +44,21 @@ TOPIC = "/tf"
 STATIC_TOPIC = "/tf_static"
 URDF_ATTACHMENT = "cram.urdf"
 URDF_MEDIA_TYPE = "application/xml"
+TF_KEEPALIVE_S = 1.0
+"""At rest (the commanded q and the target unchanged), `/tf` is written at least this often
+[s], so that a reader starting anywhere in a file has every link's pose within a second."""
+TF_RESOLUTION = 1e-9
+"""`/tf` treats joint motion below this [rad or m] per joint since its last message as rest
+(a controller holding a target flickers q in its last bits for as long as it holds it). A
+link then moves by at most the sum over the joints of this times its distance to the joint
+(CRAM: 12 joints, links within about 1.3 m): about 16 nm, so a link seen through `/tf` is
+that close to where the commanded q puts it (replay uses `/cram/tick`, never `/tf`)."""
+
+
+def keepalive_ticks(rate_hz: float, status_every: int) -> int:
+    """The most ticks between two `/tf` messages: the largest multiple of `status_every`
+    (the ticks `/tf` can be written on) within `TF_KEEPALIVE_S`, at least `status_every`."""
+    return max(1, int(TF_KEEPALIVE_S * rate_hz) // status_every) * status_every
 
 
 def _msg(name: str, *fields: tuple) -> Message:

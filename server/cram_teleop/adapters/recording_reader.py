@@ -50,6 +50,10 @@ class Recording:
         messages: number of messages read.
         events: the `/cram/event` messages (safety transitions), in order; empty for files
             written before they were recorded.
+        environments: the `/cram/environment` messages (``tick``, ``environment_version``,
+            ``name``, ``urdf``: the environment in force from that tick on; null name and
+            URDF: none), in order, the first at the start of the file; empty for files
+            written before they were recorded.
     """
 
     path: Path
@@ -60,6 +64,7 @@ class Recording:
     truncated: bool
     messages: int
     events: list[dict] = dataclasses.field(default_factory=list)
+    environments: list[dict] = dataclasses.field(default_factory=list)
 
     def missing_ticks(self) -> list[int]:
         """Tick numbers absent between the first and the last recorded tick."""
@@ -157,6 +162,7 @@ def read_recording(path: str | Path) -> Recording:
     session = None
     configs: list[dict] = []
     events: list[dict] = []
+    environments: list[dict] = []
     ticks: dict[int, RecordedTick] = {}
     stats = None
     n = 0
@@ -178,6 +184,8 @@ def read_recording(path: str | Path) -> Recording:
             stats = msg
         elif key == "event":
             events.append(msg)
+        elif key == "environment":
+            environments.append(msg)
     if session is None or session.get("format") != FORMAT:
         raise RecordingError(f"{path}: no {FORMAT} session message (not a CRAM recording?)")
     if session.get("format_version", 0) > FORMAT_VERSION:
@@ -193,4 +201,6 @@ def read_recording(path: str | Path) -> Recording:
         for k in sorted(ticks)
         if ticks[k].command is not None and (ticks[k].status or not need_status)
     ]
-    return Recording(path, session, configs, ordered, stats, state["truncated"], n, events)
+    return Recording(
+        path, session, configs, ordered, stats, state["truncated"], n, events, environments
+    )

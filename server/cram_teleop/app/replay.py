@@ -43,6 +43,8 @@ class ReplayReport:
         truncated: the file was cut short (a killed writer).
         config_changes: configuration changes seen (each checked against the recording).
         warnings: anything else worth knowing (robot description differs, ...).
+        clearance_mismatches: recorded statuses whose clearance (its least distance) differs
+            from the replayed one (the recorded environments are put in force again).
     """
 
     file: str
@@ -58,6 +60,7 @@ class ReplayReport:
     truncated: bool
     config_changes: int
     warnings: list[str]
+    clearance_mismatches: int = 0
 
 
 def robot_for(recording: Recording) -> tuple[Robot, list[str]]:
@@ -82,6 +85,21 @@ def robot_for(recording: Recording) -> tuple[Robot, list[str]]:
     return robot, warnings
 
 
+def _checker(robot: Robot, recording: Recording, message: dict | None, warnings: list[str]):
+    """The `CollisionChecker` of a recorded `/cram/environment` message (None: none)."""
+    from cram_teleop.core.collision import CollisionChecker, parse_environment
+
+    if message is None or message.get("urdf") is None:
+        return None
+    try:
+        env = parse_environment(message["urdf"], source=f"environment {message['name']!r}")
+        urdf = recording.session.get("robot", {}).get("urdf")
+        return CollisionChecker(robot, env, urdf_path=urdf)
+    except CramError as exc:
+        warnings.append(f"tick {message['tick']}: the recorded environment is not rebuilt: {exc}")
+        return None
+
+
 def replay_recording(recording: Recording) -> ReplayReport:
     """Replay `recording` through a fresh controller and compare the commands."""
     import numpy as np
@@ -98,12 +116,16 @@ def replay_recording(recording: Recording) -> ReplayReport:
     robot, warnings = robot_for(recording)
     config = config_from_json(robot, recording.configs[0]["config"])
     session = recording.session
+    first_tick = recording.ticks[0].tick if recording.ticks else 1
+    before = [e for e in recording.environments if e["tick"] < first_tick]
+    later_environments = {e["tick"]: e for e in recording.environments if e["tick"] >= first_tick}
     controller = Controller(
         robot,
         config,
         np.asarray(session["q_initial"], dtype=float),
         enable_on_connect=bool(session["enable_on_connect"]),
         stopped=bool(session.get("start_stopped", False)),  # absent before it was recorded
+        checker=_checker(robot, recording, before[-1] if before else None, warnings),
     )
     later_configs = {c["tick"]: c for c in recording.configs[1:]}
     missing = recording.missing_ticks()
@@ -113,12 +135,14 @@ def replay_recording(recording: Recording) -> ReplayReport:
         first_missing = recording.ticks[0].tick
     dp = dv = dl = 0.0
     worst, worst_dp = None, 0.0
-    flags = codes = changes = 0
+    flags = codes = changes = clearances = 0
     exact = True
     n = 0
     for rec in recording.ticks:
         if rec.tick >= first_missing:
             break
+        if (env := later_environments.get(rec.tick)) is not None:  # as the loop does
+            controller.replace_environment(rec.now, _checker(robot, recording, env, warnings))
         cmd, status = controller.tick(rec.now, tick_inputs_from_json(rec.inputs), detail=True)
         n += 1
         want_p = np.asarray(rec.command["position"], dtype=float)
@@ -140,6 +164,11 @@ def replay_recording(recording: Recording) -> ReplayReport:
             codes += st["code"] != status.code.value
             if (lam := st.get("lambda")) is not None:
                 dl = max(dl, abs(status.lam - lam))
+            c, want = status.clearance, st.get("clearance")
+            if c is None or want is None:
+                clearances += (c is None) != (want is None)
+            else:
+                clearances += c.min_m != want["min_m"]
         if rec.tick in later_configs:
             changes += 1
             if controller.config.to_json() != later_configs[rec.tick]["config"]:
@@ -165,6 +194,7 @@ def replay_recording(recording: Recording) -> ReplayReport:
         recording.truncated,
         changes,
         warnings,
+        clearances,
     )
 
 
@@ -206,6 +236,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"  bit-exact commands:          {'yes' if report.bit_exact else 'no'}")
         if report.worst_tick is not None:
             print(f"  worst tick:                  {report.worst_tick}")
+        if report.clearance_mismatches:
+            print(f"  clearance mismatches:        {report.clearance_mismatches}")
         if report.flag_mismatches or report.code_mismatches:
             print(
                 f"  flag mismatches: {report.flag_mismatches}, "

@@ -54,6 +54,7 @@ from cram_teleop.control.tick_state import TickState, track_activity
 from cram_teleop.core import measures
 from cram_teleop.core.clearance import Clearance
 from cram_teleop.core.collision import CollisionChecker
+from cram_teleop.core.environment import Environment
 from cram_teleop.core.ik import DampingMeasure, NullSpace, StepPlan, block_index
 from cram_teleop.core.limits import step_bounds
 from cram_teleop.core.robot import Robot
@@ -578,10 +579,10 @@ class Controller:
         """The commanded configuration's clearance (None without an environment)."""
         return None if self._space is None else self._space.clearance
 
-    def current_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        """(position [m], wxyz) of the commanded end-effector pose."""
-        T = self.robot.fk(self._s.q)
-        return T[:3, 3].copy(), matrix_to_wxyz(T[:3, :3])
+    @property
+    def environment(self) -> Environment | None:
+        """The environment in force (None: none), as its status's `environment_version`."""
+        return None if self._space is None else self._space.checker.environment
 
 
 __all__ = [

@@ -279,12 +279,15 @@ class Environment:
         inspection_points: name -> position in the base frame [m], (3,), read-only.
         geometry: Pinocchio's collision `GeometryModel` of the environment (every object on
             the universe joint, placements in the base frame); not to be modified.
+        urdf: the URDF text it was parsed from (`parse_environment` of it gives it again; a
+            session recording keeps it).
     """
 
     name: str
     obstacles: tuple[Obstacle, ...]
     inspection_points: dict[str, np.ndarray]
     geometry: pin.GeometryModel
+    urdf: str | None = None
 
 
 class LoadedEnvironment(NamedTuple):
@@ -496,6 +499,7 @@ def parse_environment(
         obstacles=tuple(obstacles),
         inspection_points=points,
         geometry=env_geom,
+        urdf=urdf_text,
     )
 
 
