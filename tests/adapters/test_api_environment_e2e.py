@@ -7,6 +7,8 @@ tick boundary; a PUT answers once its status reports it, so `/state` shows it at
 
 from __future__ import annotations
 
+import threading
+
 import httpx
 import pytest
 
@@ -24,6 +26,10 @@ FAR_BOX = (
     '<origin xyz="0 0 3"/></joint>\n</robot>\n'
 )
 XML = {"Content-Type": "application/xml"}
+D_S = 0.005  # the security distance d_s (the configuration's default)
+WALL_AFT_X_M = -0.46  # wing_bay.toml: the aft end wall's centre plane, 20 mm thick
+WALL_HALF_M = 0.01
+TIP_RADIUS_M = 0.02  # collision.toml [tip]
 
 
 @pytest.fixture(scope="module")
@@ -63,6 +69,50 @@ def test_the_start_up_file_is_in_force(http):
     assert {o["type"] for o in got["obstacles"]} == {"box"}
     assert state(http)["environment"] == "wing_bay"
     assert state(http)["clearance"] is not None
+
+
+def test_a_target_inside_a_wall_is_blocked_and_the_clearance_stays_above_d_s(http, bay_server):
+    """From the start pose (the tip outside the bay, beyond its aft end wall), a target in
+    the middle of that wall: the arm runs into the wall, the damper holds it back, the
+    error stops shrinking, and the wait answers `blocked`. Meanwhile /state is sampled from
+    a second connection every ~20 ms (a sample of the published commands: the guard in
+    control.space refuses every command below d_s, so no sample can be)."""
+    home = bay_server.home
+    _, y, _ = home["position"]
+    target = {"position": [WALL_AFT_X_M, y, 1.50], "wxyz": home["wxyz"]}
+    clearances: list[float] = []
+    done = threading.Event()
+
+    def sample() -> None:
+        with httpx.Client(
+            base_url=bay_server.url + "/api/v1",
+            headers={"Authorization": f"Bearer {bay_server.token}"},
+            timeout=15.0,
+        ) as other:
+            while not done.is_set():
+                clearances.append(other.get("/state").json()["clearance"]["min_m"])
+                done.wait(0.02)
+
+    sampler = threading.Thread(target=sample)
+    sampler.start()
+    try:
+        # a stall is given up after stall_time_s = 0.5 s without progress; the way to the
+        # wall is < 0.6 m at <= 0.25 m/s: 30 s (the API's longest wait) is far beyond both
+        r = http.put("/target", params={"wait": "true", "timeout": 30}, json=target)
+    finally:
+        done.set()
+        sampler.join()
+    assert r.status_code == 200, r.text
+    result = r.json()
+    assert result["reached"] is False and result["reason"] == "blocked", result
+    # the tip's sphere stays d_s off the wall's faces, so its centre stays this far from
+    # the target in the wall's centre plane (1e-6 m: the clearance's GJK tolerance)
+    assert result["error_position"] >= WALL_HALF_M + TIP_RADIUS_M + D_S - 1e-6
+    assert state(http)["clearance"]["min_m"] >= D_S
+    assert len(clearances) > 1 and min(clearances) >= D_S, min(clearances)
+    # back to the start pose for the tests below (they need the arm enabled)
+    r = http.put("/target", params={"wait": "true", "timeout": 30}, json=home)
+    assert r.json()["reason"] == "converged", r.text
 
 
 def test_a_put_while_enabled_is_409_and_the_bay_stays(http):

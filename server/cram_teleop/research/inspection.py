@@ -2,10 +2,16 @@
 environment, in three variants of the controller.
 
 Each point is one simulated session (`scenarios.run_session`: the real `Controller` and
-`ControlLoop` on the simulated drive, in simulated time) from the named HOME pose. Its pose
-targets, each `HOLD_S` after the previous, are the forward kinematics of three
-configurations (`_waypoints`): the tip under the port's centre, above it in the bay, and on
-the point (the point's `witness_q`, with its orientation). The variants:
+`ControlLoop` on the simulated drive, in simulated time) from the named HOME pose, driven the
+way an operator would: the tip through the port and along a route into the bay, by pose
+targets `WAYPOINT_S` apart and `STEP_M` apart along the route, and `HOLD_S` on the last.
+The route (`route_tips`) goes beside HOME's tip, under the port (`PORT_BELOW_M`), then up
+the point's witness configuration's joint centres (follow-the-leader: the witness's chain
+passes through the port and around the ribs with every capsule 20 mm from everything) to
+the point. Each waypoint's pose is the forward kinematics of a configuration found by the
+witness search seeded from the previous waypoint's (`route`: a continuation, every pair at
+least 20 mm apart), so that the targets are reachable in turn without a jump. The
+variants:
 
 * `free`: no environment in the controller (the paper's law alone; the walls are only
   measured afterwards);
@@ -25,6 +31,7 @@ way.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -38,10 +45,22 @@ from cram_teleop.core.robot import Robot
 from cram_teleop.research.scenarios import Scenario, ScriptedTarget, pose_of, run_session
 from cram_teleop.research.witness import find_witness
 
-__all__ = ["CLEARANCE_RATE", "HOLD_S", "VARIANTS", "PointResult", "run_inspection", "to_markdown"]
+__all__ = [
+    "CLEARANCE_RATE",
+    "HOLD_S",
+    "STEP_M",
+    "VARIANTS",
+    "WAYPOINT_S",
+    "PointResult",
+    "route",
+    "route_tips",
+    "run_inspection",
+    "to_markdown",
+]
 
 HOLD_S = 2.5
-"""Time per waypoint [s]: the approach gain brings a 0.3 m step to within 0.5 mm in ~2 s."""
+"""Time on the last waypoint [s]: the approach gain brings a 0.3 m step to within 0.5 mm in
+~2 s."""
 CLEARANCE_RATE = 2.0
 """k_c of the `damper+clearance` variant [1/s]."""
 VARIANTS = ("free", "damper", "damper+clearance")
@@ -76,27 +95,63 @@ class PointResult:
 
 
 PORT_BELOW_M = (0.0, 0.105, 1.20)
-"""Tip waypoint under the port's centre [m] (the floor's underside is at 1.28 m)."""
-PORT_ABOVE_M = (0.0, 0.105, 1.45)
-"""Tip waypoint above the port's centre [m], inside the bay."""
+"""Tip waypoint under the port, on the arm's first joint axis [m] (the floor's underside is
+at 1.28 m)."""
+STEP_M = 0.025
+"""Spacing of the tip's waypoints along the route [m]."""
+WAYPOINT_S = 0.25
+"""Time per waypoint [s] (0.1 m/s along the route, under the 0.25 m/s speed limit)."""
 
 
-def _waypoints(robot: Robot, checker: CollisionChecker, q0, witness) -> list[np.ndarray]:
-    """Configurations with the tip under the port, above it, and on the point: each found by
-    `research.witness.find_witness` seeded from the witness and from the previous one, so
-    that consecutive targets are near each other in joint space; the joint-space
-    interpolation where the search finds nothing."""
+def route_tips(robot: Robot, q0: np.ndarray, witness: np.ndarray) -> list[np.ndarray]:
+    """The tip's route from q0 to the witness's tip [m] (base frame), every `STEP_M`.
+
+    The corners: beside HOME's tip on the port axis' y, under the port (`PORT_BELOW_M`),
+    then the witness's own joint centres above that, from the port up to the tip
+    (follow-the-leader: the tip goes where the witness's chain lies, which passes through
+    the port and keeps its capsules at least 20 mm from everything).
+    """
+    home = robot.fk(q0)[:3, 3]
+    below = np.asarray(PORT_BELOW_M, dtype=float)
+    corners = [home, np.array([home[0], below[1], below[2]]), below]
+    for name, T in robot.frame_poses(witness).items():
+        p = T[:3, 3]
+        # zero-length links (universal joints, the wrist) share a centre: keep it once
+        if name.startswith("frame_") and p[2] > below[2] and np.linalg.norm(p - corners[-1]) > 1e-6:
+            corners.append(p)
+    tips = []
+    for a, b in itertools.pairwise(corners):
+        k = max(1, math.ceil(float(np.linalg.norm(b - a)) / STEP_M))
+        tips += [a + (b - a) * s for s in np.arange(1, k + 1) / k]
+    return tips
+
+
+def route(
+    robot: Robot, checker: CollisionChecker, q0: np.ndarray, witness: np.ndarray
+) -> list[np.ndarray]:
+    """Configurations along `route_tips`, each found by `research.witness.find_witness`
+    seeded from the previous one only (a continuation: consecutive configurations are near
+    each other, every pair at least 20 mm apart). The last puts the tip on the point; it
+    is not the witness (whose orientation may be far from the route's).
+
+    Raises:
+        ValueError: the search finds no configuration for a waypoint.
+    """
     path, prev = [], np.asarray(q0, dtype=float)
-    for k, tip in enumerate((PORT_BELOW_M, PORT_ABOVE_M)):
-        q = find_witness(robot, checker, tip, (prev, witness), starts=5)
-        path.append(q if q is not None else q0 + (witness - q0) * (k + 1) / 3.0)
-        prev = path[-1]
-    return [*path, witness]
+    tips = route_tips(robot, prev, witness)
+    for k, tip in enumerate(tips):
+        q = find_witness(robot, checker, tip, (prev,), starts=0, iterations=100)
+        if q is None:
+            raise ValueError(f"no configuration for waypoint {k} of {len(tips)} at {tip}")
+        path.append(q)
+        prev = q
+    return path
 
 
 def _scenario(robot: Robot, name: str, q0: np.ndarray, path: list[np.ndarray]) -> Scenario:
-    targets = tuple(ScriptedTarget(HOLD_S * k, pose_of(robot, q)) for k, q in enumerate(path))
-    return Scenario(name, f"HOME to {name}", tuple(q0), HOLD_S * (len(path) + 1), targets)
+    targets = tuple(ScriptedTarget(WAYPOINT_S * k, pose_of(robot, q)) for k, q in enumerate(path))
+    duration = WAYPOINT_S * (len(path) - 1) + HOLD_S
+    return Scenario(name, f"HOME to {name}", tuple(q0), duration, targets)
 
 
 def run_inspection(
@@ -112,7 +167,8 @@ def run_inspection(
     Args:
         robot: the robot.
         environment: the environment (its inspection points name the targets).
-        witnesses: a configuration per inspection point that reaches it (the waypoints).
+        witnesses: a configuration per inspection point that reaches it (the route follows
+            its chain, `route_tips`).
         variants: which of `VARIANTS`.
         config: the controller configuration (default: the table's defaults).
     """
@@ -121,7 +177,7 @@ def run_inspection(
     oracle = CollisionChecker(robot, environment)
     results = []
     for name, witness in witnesses.items():
-        path = _waypoints(robot, oracle, q0, np.asarray(witness, dtype=float))
+        path = route(robot, oracle, q0, np.asarray(witness, dtype=float))
         scenario = _scenario(robot, name, q0, path)
         for variant in variants:
             if variant not in VARIANTS:
