@@ -115,6 +115,30 @@ def test_the_gauge_says_when_there_is_no_environment(scene, port):
     assert wait_until(lambda: "no environment loaded" in scene.space.gauge.content)
 
 
+def _clearance_trace(scene) -> tuple[np.ndarray, ...]:
+    return scene.charts.clearance_series(time.monotonic())
+
+
+def test_the_clearance_chart_traces_the_status_clearance_in_mm_with_d_s_and_d_i(scene, port):
+    port.push(port.make_status(HOME_Q, environment="wing_bay", clearance=clearance(0.0123)))
+
+    def sampled() -> bool:
+        mm = _clearance_trace(scene)[1]
+        return mm.size > 0 and bool(np.isclose(mm[-1], 12.3))
+
+    assert wait_until(sampled)  # samples at 10 Hz: within 5 s many times over
+    t, _, d_s, d_i = _clearance_trace(scene)
+    assert np.all(t <= 0.0)  # seconds before now, as the other charts
+    np.testing.assert_allclose([d_s[-1], d_i[-1]], [D_S * 1e3, D_I * 1e3])
+
+
+def test_the_clearance_chart_is_empty_without_an_environment(scene, port):
+    assert wait_until(lambda: _clearance_trace(scene)[1].size > 0)  # the bay: sampled
+    port.environment = None
+    port.push(port.make_status(HOME_Q, clearance=None))
+    assert wait_until(lambda: all(a.size == 0 for a in _clearance_trace(scene)))
+
+
 @pytest.mark.parametrize(
     ("code", "says"),
     [(StatusCode.NEAR_COLLISION, "slowed"), (StatusCode.COLLISION_STOP, "held")],

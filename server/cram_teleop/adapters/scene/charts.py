@@ -1,7 +1,10 @@
-"""The Charts tab: the last 20 s of measures, end-effector pose and joints (uPlot).
+"""The Charts tab: the last 20 s of measures, end-effector pose, joints and clearance (uPlot).
 
 Samples are taken at `CHART_SAMPLE_HZ` from the scene thread, also while nobody watches, into
-`panel.History` rings; the charts are redrawn at `CHART_PUSH_HZ`.
+`panel.History` rings; the charts are redrawn at `CHART_PUSH_HZ`. The clearance chart (the
+status's `clearance.min_m` in mm, with d_s and d_i as dashed lines) is empty while no
+environment is loaded: its history is cleared on a status without a clearance, so that it
+never shows the clearance of an environment that is gone.
 """
 
 from __future__ import annotations
@@ -46,7 +49,7 @@ def _empty(k: int) -> tuple[np.ndarray, ...]:
 
 
 class Charts:
-    """The three charts and their sample histories.
+    """The four charts and their sample histories.
 
     Args:
         robot: the robot (its joint count and which joints are revolute).
@@ -58,12 +61,14 @@ class Charts:
         self._hist_measures = panel.History(samples, 5)
         self._hist_pose = panel.History(samples, 6)
         self._hist_joints = panel.History(samples, robot.n)
+        self._samples = samples
+        self._hist_clearance = panel.History(samples, 3)
         self._next_sample = -math.inf
         self._next_push = -math.inf
         self._charts: tuple = ()
 
     def build(self, gui: viser.GuiApi) -> None:
-        """Add the three charts (in the tab that is current)."""
+        """Add the four charts (in the tab that is current)."""
         x_series = {"label": "t [s]"}
         x_scale = {"time": False}
         measures_chart = gui.add_uplot(
@@ -108,9 +113,28 @@ class Charts:
             title="Joints (Fig. 6 bottom)",
             aspect=1.3,
         )
-        self._charts = (measures_chart, pose_chart, joints_chart)
+        clearance_chart = gui.add_uplot(
+            data=_empty(4),
+            series=(
+                x_series,
+                _line("clearance [mm]", "#1971c2"),
+                _line("d_s [mm]", "#e03131", (4, 4)),
+                _line("d_i [mm]", "#f08c00", (4, 4)),
+            ),
+            scales={"x": x_scale, "y": {"auto": True}},
+            title="Clearance: the nearest pair [mm] (no environment: empty)",
+            aspect=1.6,
+        )
+        self._charts = (measures_chart, pose_chart, joints_chart, clearance_chart)
 
-    def sample(self, st: StatusView, measures_seen, threshold: float, now: float) -> None:
+    def sample(
+        self,
+        st: StatusView,
+        measures_seen,
+        threshold: float,
+        now: float,
+        distances: tuple[float, float],
+    ) -> None:
         """Record one sample every 1 / CHART_SAMPLE_HZ (also while nobody watches).
 
         Args:
@@ -118,6 +142,7 @@ class Charts:
             measures_seen: the newest non-None `measures` of a status (its view).
             threshold: H_0 in force (drawn as a line on the measures chart).
             now: the scene clock [s].
+            distances: (d_i, d_s) in force [m] (drawn as lines on the clearance chart).
         """
         if now < self._next_sample:
             return
@@ -139,12 +164,23 @@ class Charts:
         desired = st.target.position if st.target is not None else ee
         self._hist_pose.append(now, [*map(float, desired), *map(float, ee)])
         self._hist_joints.append(now, np.where(self._robot.is_revolute, np.degrees(q), q * 1e3))
+        c = st.clearance
+        if c is None:
+            if len(self._hist_clearance):
+                self._hist_clearance = panel.History(self._samples, 3)
+        else:
+            d_i, d_s = distances
+            self._hist_clearance.append(now, [f(c.min_m, 0.0) * 1e3, d_s * 1e3, d_i * 1e3])
+
+    def clearance_series(self, now: float) -> tuple[np.ndarray, ...]:
+        """(t - now [s], clearance [mm], d_s [mm], d_i [mm]) as the clearance chart draws them;
+        empty arrays while no environment is loaded."""
+        return self._hist_clearance.read(now)
 
     def push(self, now: float) -> None:
         """Redraw the charts, at most CHART_PUSH_HZ times a second."""
         if now >= self._next_push:
             self._next_push = now + 1.0 / CHART_PUSH_HZ
-            for chart, hist in zip(
-                self._charts, (self._hist_measures, self._hist_pose, self._hist_joints), strict=True
-            ):
+            hists = (self._hist_measures, self._hist_pose, self._hist_joints, self._hist_clearance)
+            for chart, hist in zip(self._charts, hists, strict=True):
                 chart.data = hist.read(now)

@@ -359,7 +359,8 @@ class SceneServer:
         watched = self._inputs.watched()
         if st is not None:
             threshold = self._config.ik_config()["threshold"]
-            self._charts.sample(st, self._measures, threshold, now)
+            distances = self._config.distances()
+            self._charts.sample(st, self._measures, threshold, now, distances)
         if not watched:
             return  # nobody looks: no scene work (a browser that connects gets the next frame)
         with server.atomic():
@@ -389,3 +390,8 @@ class SceneServer:
     def space(self) -> SpaceView:
         """The environment's handles, the closest pair's line and the gauge (for tests)."""
         return self._space
+
+    @property
+    def charts(self) -> Charts:
+        """The Charts tab's charts and histories (for tests)."""
+        return self._charts
