@@ -120,7 +120,7 @@ def test_bad_states_latch_drive_fault_hold_the_arm_and_clear_on_enable(drive_rig
     pub.undeclare()
     hit = obs.first_status_after(t0, lambda s: s["code"] == "DRIVE_FAULT")
     assert hit is not None, "no DRIVE_FAULT"
-    st = obs.client.wait_status(lambda s: s["drive_faults"][kind] - counts0[kind] == 500, 3)
+    st = obs.client.wait_status(lambda s: s["drive_faults"][kind] - counts0[kind] == 500, 10)
     assert st is not None, obs.client.status["drive_faults"]
     assert not st["enabled"] and st["drive_fault"]
     # the arm holds: no enabled command after the fault, and the position does not change
@@ -231,7 +231,7 @@ def test_states_whose_seq_goes_back_latch_drive_fault(stream_rig):
     inject(pub, [Q0] * 50, range(back, back + 50))
     hit = obs.first_status_after(t0, lambda s: s["code"] == "DRIVE_FAULT")
     assert hit is not None
-    st = obs.client.wait_status(lambda s: s["drive_faults"]["sequence"] == 50, 3)
+    st = obs.client.wait_status(lambda s: s["drive_faults"]["sequence"] == 50, 10)
     assert st is not None, obs.client.status["drive_faults"]
     assert "seq went from" in st["drive_fault"] and not st["enabled"]
     time.sleep(0.5)

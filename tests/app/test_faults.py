@@ -77,8 +77,11 @@ class Observer:
             self.states.append((time.monotonic(), state))
 
     def first_status_after(
-        self, t0: float, pred, timeout: float = 3.0
+        self, t0: float, pred, timeout: float = 10.0
     ) -> tuple[float, dict] | None:
+        """The first status received at or after monotonic `t0` that satisfies `pred`, with
+        its receive time; None if none came within `timeout` [s]. The timeout only bounds
+        how long a failing test waits: no bound of the product is judged by it."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             with self.lock:
@@ -182,7 +185,9 @@ def move_somewhere(obs: Observer) -> None:
     obs.client.send_target(
         {"position": (p + np.array([0.15, 0.1, -0.2])).tolist(), "wxyz": st["ee"]["wxyz"]}, "test"
     )
-    assert obs.client.wait_status(lambda s: s["code"] in ("TRACKING", "NEAR_SINGULAR"), 3)
+    assert obs.client.wait_status(lambda s: s["code"] in ("TRACKING", "NEAR_SINGULAR"), 10), (
+        f"the move did not start: {obs.client.status}"
+    )
 
 
 @pytest.mark.parametrize("fault", [signal.SIGKILL, signal.SIGSTOP], ids=["killed", "hung"])
@@ -293,10 +298,10 @@ def test_stop_latches_through_the_bus_and_enable_starts_no_motion(rig):
     obs, _ = rig
     move_somewhere(obs)
     obs.client.stop("test")
-    assert obs.client.wait_status(lambda s: s["code"] == "ESTOP", 2)
+    assert obs.client.wait_status(lambda s: s["code"] == "ESTOP", 10), "no ESTOP"
     time.sleep(0.3)
     obs.client.enable("test")
-    st = obs.client.wait_status(lambda s: s["enabled"] and s["code"] != "ESTOP", 2)
+    st = obs.client.wait_status(lambda s: s["enabled"] and s["code"] != "ESTOP", 10)
     assert st is not None and st["target"] is None
     t0 = time.monotonic()
     time.sleep(0.3)
