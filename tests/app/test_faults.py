@@ -327,9 +327,11 @@ conf.insert_json5("mode", '"peer"')
 conf.insert_json5("connect/endpoints", '["%s"]')
 conf.insert_json5("scouting/multicast/enabled", "false")
 conf.insert_json5("transport/link/tcp", '{so_rcvbuf: 4096}')
+def hang(sample):
+    print("receiving", flush=True)  # the publisher routes to us: now hang
+    time.sleep(60)
 with zenoh.open(conf) as s:
-    sub = s.declare_subscriber("%s", lambda sample: time.sleep(10))
-    print("ready", flush=True)
+    sub = s.declare_subscriber("%s", hang)
     time.sleep(60)
 """
 
@@ -374,10 +376,12 @@ def wait_congested(pid: int, timeout_s: float) -> bool:
 
 
 def hung_subscriber(endpoint: str, key: str) -> subprocess.Popen:
+    """A peer subscribed to `key`, returned once the first sample has reached it (the
+    publisher then routes to it) and its callback has hung; it exits by itself after 60 s."""
     sub = subprocess.Popen(
         [sys.executable, "-c", HUNG_SUBSCRIBER % (endpoint, key)], stdout=subprocess.PIPE, text=True
     )
-    assert sub.stdout.readline().strip() == "ready"
+    assert sub.stdout.readline().strip() == "receiving"
     return sub
 
 
@@ -386,9 +390,11 @@ def test_a_hung_subscriber_does_not_stretch_the_loop(tmp_path):
     must not hold up the loop: the commands keep going out to everyone else at the loop rate.
 
     The test checks that the congestion really happened (the controller's send queue to the
-    hung peer is full) before it counts. It counts the commands sent, by their own stamps, over
-    3 s of congestion. A publisher that blocked on the hung peer (`CongestionControl.BLOCK`
-    waits up to Zenoh's `wait_before_close`, 5 s) would send none. The loop re-phases and loses
+    hung peer is full) before it counts. It counts the commands sent over 3 s of congestion on
+    the controller's own stamps and seqs (a seq per published command; what this process
+    missed while it was not scheduled still counts as sent). A publisher that blocked on the
+    hung peer (`CongestionControl.BLOCK` waits up to Zenoh's `wait_before_close`, 5 s) would
+    send none. The loop re-phases and loses
     ticks only when it falls more than `CATCH_UP_S` (0.1 s) behind, which this machine's own
     stalls can cause now and then; 80 % allows those and no blocking at all.
     """
@@ -402,12 +408,24 @@ def test_a_hung_subscriber_does_not_stretch_the_loop(tmp_path):
         try:
             os.kill(sub.pid, signal.SIGSTOP)  # hung: its socket fills up, nobody reads it
             assert wait_congested(sub.pid, 10.0), "the hung peer's socket never filled"
+            # a window of 3 s on the wall clock, which the commands' stamps share
+            w0_ns = time.time_ns()
+            w1_ns = w0_ns + 3_000_000_000
             t0 = time.monotonic()
-            time.sleep(3.0)
-            sent = obs.commands_after(t0)
-            rate_hz = obs.client.status["loop"]["rate_setpoint_hz"]
-            assert len(sent) >= 0.8 * rate_hz * 3.0, f"{len(sent)} commands in 3 s"
+            # wait until the controller has sent past the window (and all in it has arrived)
+            past = obs.wait_commands_after(t0, pred=lambda c: c.stamp_ns > w1_ns, timeout=15.0)
+            assert past, "the controller sent nothing after the 3 s window"
             assert queued_to(sub.pid) > 0, "still congested at the end"
+            # Sent, not received: the seqs of the first and last command stamped in the window
+            # count every command the controller published in between, whether or not this
+            # process (a peer like the others) read each one in time.
+            inside = [c for c in obs.commands_after(t0) if w0_ns <= c.stamp_ns <= w1_ns]
+            assert inside, "no command stamped in the 3 s window"
+            first = min(inside, key=lambda c: c.stamp_ns)
+            last = max(inside, key=lambda c: c.stamp_ns)
+            rate_hz = obs.client.status["loop"]["rate_setpoint_hz"]
+            sent = last.seq - first.seq
+            assert sent >= 0.8 * rate_hz * 3.0, f"{sent} commands sent in the 3 s window"
         finally:
             os.kill(sub.pid, signal.SIGCONT)
             sub.kill()
