@@ -153,6 +153,29 @@ BAD = {
         FAR_BOX.replace('type="fixed"', 'type="revolute"'),
         "fixed",
     ),
+    # finite, but its geometry overflows to inf and NaN (was a 500)
+    "origin_1e308": (FAR_BOX.replace('xyz="0 0 3"', 'xyz="1e308 0 3"'), "at most 100 m"),
+    "size_1e308": (env_urdf(obstacle('<box size="1e308 1 1"/>')), "at most 100 m"),
+    # two origins of 60 m each, chained: 120 m from the base
+    "chained_origins": (
+        env_urdf(
+            obstacle('<sphere radius="0.1"/>', "60 0 0", name="a")
+            + obstacle('<sphere radius="0.1"/>', "60 0 0", name="b").replace(
+                '<parent link="root"/>', '<parent link="a"/>'
+            )
+        ),
+        "at most 100 m",
+    ),
+    # 257 spheres (17 kB): loading them took minutes with a few thousand
+    "too_many_shapes": (
+        env_urdf(
+            '  <link name="thing">'
+            + '<collision><geometry><sphere radius="0.01"/></geometry></collision>' * 257
+            + '</link>\n  <joint name="j" type="fixed"><parent link="root"/>'
+            '<child link="thing"/><origin xyz="0 0 3"/></joint>\n'
+        ),
+        "at most 1024 links and 256 collision elements",
+    ),
 }
 
 

@@ -48,6 +48,15 @@ _MM = 1e-3  # [m/mm]
 _MESH_SUFFIXES = (".stl", ".obj", ".dae")
 INSPECTION_PREFIX = "inspection"
 """An environment link without geometry whose name starts with this is an inspection point."""
+EXTENT_M = 100.0
+"""[m] the largest size and coordinate an environment URDF may give (each origin's xyz, each
+shape's size, each obstacle's and inspection point's position in {1}): the robot reaches a
+few metres; 1e308 m is finite yet overflows the geometry's arithmetic to inf and NaN."""
+MAX_SHAPES = 256
+"""The most `<collision>` elements an environment may have (the wing bay has 11): loading
+takes time superlinear in their number (4000 spheres, 270 kB of URDF: minutes)."""
+MAX_LINKS = 1024
+"""The most links an environment may have (obstacles, inspection points, the root)."""
 
 
 class StartInCollision(InvalidInput):
@@ -334,7 +343,10 @@ def environment_json(loaded: LoadedEnvironment | None) -> dict:
     }
 
 
-def _floats(text: str | None, count: int, where: str, default: str | None = None) -> list[float]:
+def _floats(
+    text: str | None, count: int, where: str, default: str | None = None, bound: float = math.inf
+) -> list[float]:
+    """`count` finite numbers of at most `bound` in magnitude, from a URDF attribute."""
     text = default if text is None else text
     if text is None:
         raise InvalidInput(f"{where}: missing")
@@ -346,7 +358,18 @@ def _floats(text: str | None, count: int, where: str, default: str | None = None
         raise InvalidInput(f"{where}: expected {count} numbers, got {text!r}")
     if not all(math.isfinite(v) for v in values):
         raise InvalidInput(f"{where}: must be finite, got {text!r}")
+    if not all(abs(v) <= bound for v in values):
+        raise InvalidInput(f"{where}: must be at most {bound:g} m in magnitude, got {text!r}")
     return values
+
+
+def _check_extent(p_base: np.ndarray, where: str) -> None:
+    """A position in {1} [m] within `EXTENT_M` (chained origins add up)."""
+    if not np.all(np.abs(p_base) <= EXTENT_M):  # NaN fails too
+        raise InvalidInput(
+            f"{where}: placed at {np.round(p_base, 3).tolist()} m in the base frame; every "
+            f"coordinate must be at most {EXTENT_M:g} m in magnitude"
+        )
 
 
 def _check_shape(geometry: ET.Element, where: str, base_dir: Path | None, allow_meshes: bool):
@@ -358,7 +381,7 @@ def _check_shape(geometry: ET.Element, where: str, base_dir: Path | None, allow_
     kind = shape.tag
 
     def positive(attr: str, count: int = 1) -> list[float]:
-        values = _floats(shape.get(attr), count, f"{where} {kind} {attr}")
+        values = _floats(shape.get(attr), count, f"{where} {kind} {attr}", bound=EXTENT_M)
         if not all(v > 0 for v in values):
             raise InvalidInput(f"{where} {kind} {attr}: must be > 0, got {shape.get(attr)!r}")
         return values
@@ -412,9 +435,11 @@ def parse_environment(
         The environment.
 
     Raises:
-        InvalidInput: the text is not well-formed XML or not a URDF, a joint is not fixed, a
-            shape is unknown or has a non-finite or non-positive size, a mesh file is
-            missing, two obstacles share a name, or Pinocchio rejects it.
+        InvalidInput: the text is not well-formed XML or not a URDF, it has more than
+            `MAX_LINKS` links or `MAX_SHAPES` collision elements, a joint is not fixed, a
+            shape is unknown or has a non-finite or non-positive size, a size or position
+            exceeds `EXTENT_M`, a mesh file is missing, two obstacles share a name, or
+            Pinocchio rejects it.
     """
     base = Path(base_dir) if base_dir is not None else None
     try:
@@ -423,6 +448,12 @@ def parse_environment(
         raise InvalidInput(f"{source}: malformed XML: {exc}") from exc
     if root.tag != "robot" or not root.get("name"):
         raise InvalidInput(f"{source}: the root element must be <robot name=...>")
+    n_links, n_shapes = len(root.findall("link")), len(root.findall("link/collision"))
+    if n_links > MAX_LINKS or n_shapes > MAX_SHAPES:
+        raise InvalidInput(
+            f"{source}: {n_links} links and {n_shapes} <collision> elements; at most "
+            f"{MAX_LINKS} links and {MAX_SHAPES} collision elements"
+        )
     for joint in root.findall("joint"):
         if joint.get("type") != "fixed":
             raise InvalidInput(
@@ -432,7 +463,7 @@ def parse_environment(
         origin = joint.find("origin")
         if origin is not None:
             where = f"{source} joint {joint.get('name')!r} origin"
-            _floats(origin.get("xyz"), 3, f"{where} xyz", default="0 0 0")
+            _floats(origin.get("xyz"), 3, f"{where} xyz", default="0 0 0", bound=EXTENT_M)
             _floats(origin.get("rpy"), 3, f"{where} rpy", default="0 0 0")
     shapes: list[tuple[str, str, tuple[float, ...], str | None]] = []  # link, kind, size, mesh
     for link in root.findall("link"):
@@ -440,7 +471,9 @@ def parse_environment(
             where = f"{source} link {link.get('name')!r} collision {i}"
             origin = col.find("origin")
             if origin is not None:
-                _floats(origin.get("xyz"), 3, f"{where} origin xyz", default="0 0 0")
+                _floats(
+                    origin.get("xyz"), 3, f"{where} origin xyz", default="0 0 0", bound=EXTENT_M
+                )
                 _floats(origin.get("rpy"), 3, f"{where} origin rpy", default="0 0 0")
             geometry = col.find("geometry")
             if geometry is None:
@@ -478,6 +511,7 @@ def parse_environment(
         kind, size, mesh = by_link[link_name][i]
         name = link_name if len(by_link[link_name]) == 1 else f"{link_name}_{i}"
         placement = obj.placement  # already relative to the universe joint
+        _check_extent(placement.translation, f"{source} obstacle {name!r}")
         T = placement.homogeneous.copy()
         T.setflags(write=False)
         obstacles.append(Obstacle(name, kind, size, T, mesh))
@@ -489,6 +523,7 @@ def parse_environment(
             if fr.name in geom_links:
                 raise InvalidInput(f"{source}: inspection point {fr.name!r} has geometry")
             p = np.array(fr.placement.translation, dtype=float)
+            _check_extent(p, f"{source} inspection point {fr.name!r}")
             p.setflags(write=False)
             points[fr.name] = p
     return Environment(

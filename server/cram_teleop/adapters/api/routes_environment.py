@@ -131,7 +131,8 @@ def _replace(ctx: ApiContext, cid: str, loaded: LoadedEnvironment | None, urdf: 
         raise HTTPException(
             status_code=504,
             detail="the controller did not report the new environment within "
-            f"{APPLY_TIMEOUT_S:g} s",
+            f"{APPLY_TIMEOUT_S:g} s; a slow controller may still put it in force: GET "
+            "/api/v1/environment shows the one in force",
         )
     if s.get("environment_version", 0) <= version0:
         raise _invalid(str(s.get("last_rejection") or "the controller refused the environment"))
