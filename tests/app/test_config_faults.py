@@ -179,7 +179,8 @@ def test_a_cap_raised_at_start_up_is_the_bound(rig):
 
 @pytest.fixture(scope="module")
 def capped_server():
-    with CramServer(extra_args=["--ee-speed-cap", "0.5", "--no-record"]) as server:
+    args = ["--ee-speed-cap", "0.5", "--security-distance-floor", "0.003", "--no-record"]
+    with CramServer(extra_args=args) as server:
         yield server
 
 
@@ -218,3 +219,18 @@ def test_patch_config_holds_the_start_up_cap(http):
     r = http.patch("/config", json={"ee_speed_max": 0.5})
     assert r.status_code == 200 and r.json()["ee_speed_max"] == 0.5
     http.patch("/config", json={"ee_speed_max": config["ee_speed_max"]})
+
+
+def test_patch_config_holds_the_start_up_floor_of_the_security_distance(http):
+    config = http.get("/config").json()
+    assert config["security_distance_floor_m"] == 0.003  # the flag reached the controller
+    for d_s in (0.0, 0.0029):  # 0: a guard that lets links touch
+        r = http.patch("/config", json={"security_distance_m": d_s})
+        assert r.status_code == 422, r.text
+        assert r.json()["detail"][0]["loc"] == ["body", "security_distance_m"]
+        assert "--security-distance-floor" in r.json()["message"]
+    assert http.patch("/config", json={"security_distance_floor_m": 0.0}).status_code == 422
+    assert http.get("/config").json() == config  # nothing changed
+    r = http.patch("/config", json={"security_distance_m": 0.003})
+    assert r.status_code == 200 and r.json()["security_distance_m"] == 0.003
+    http.patch("/config", json={"security_distance_m": config["security_distance_m"]})

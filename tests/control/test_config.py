@@ -135,3 +135,38 @@ def test_joint_limits_refuse_a_robot_the_config_was_not_made_for(base):
 
     with pytest.raises(InvalidInput, match="other joint limits"):
         base.joint_limits(OtherRobot())
+
+
+def test_no_patch_lowers_the_security_distance_below_its_start_up_floor(base):
+    # the default floor is the default d_s (5 mm): d_s = 0 (contact) is refused, naming the flag
+    for d_s in (0.0, 0.004):
+        msg = refused(base, {"security_distance_m": d_s})
+        assert msg.startswith("security_distance_m:") and "--security-distance-floor" in msg
+    assert base.patched({"security_distance_m": 0.01}).security_distance_m == 0.01  # raising is
+    assert "fixed when the controller starts" in refused(base, {"security_distance_floor_m": 0.0})
+
+
+def test_a_lower_floor_is_set_at_start_up_and_survives_the_json_round_trip():
+    cfg = ControllerConfig.from_robot(ROBOT, security_distance_floor_m=0.002)
+    assert cfg.security_distance_m == 0.005  # the default d_s does not fall with the floor
+    assert cfg.patched({"security_distance_m": 0.002}).security_distance_m == 0.002
+    assert refused(cfg, {"security_distance_m": 0.0019}).startswith("security_distance_m:")
+    d = cfg.to_json()
+    assert d["security_distance_floor_m"] == 0.002
+    with pytest.raises(InvalidInput, match="security_distance_m"):  # the web process's check
+        ControllerConfig.from_json(ROBOT, d).patched({"security_distance_m": 0.001})
+
+
+def test_a_floor_above_the_default_raises_the_default_d_s():
+    assert (
+        ControllerConfig.from_robot(ROBOT, security_distance_floor_m=0.01).value(
+            "security_distance_m"
+        )
+        == 0.01
+    )
+
+
+@pytest.mark.parametrize("floor", [0.0, -0.001, 0.02, math.inf, math.nan])
+def test_a_floor_must_be_in_its_range(floor):
+    with pytest.raises(InvalidInput, match="security_distance_floor_m"):
+        ControllerConfig.from_robot(ROBOT, security_distance_floor_m=floor)

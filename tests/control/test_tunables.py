@@ -44,14 +44,15 @@ def test_the_defaults_are_the_tables():
 def test_each_number_is_refused_just_outside_its_range_and_taken_at_its_bounds(t):
     base = ControllerConfig.from_robot(ROBOT)
     hi = base.value(t.capped_by) if t.capped_by else t.hi
-    if t.lo is not None:
+    lo = base.value(t.floored_by) if t.floored_by else t.lo  # a floor is taken (closed)
+    if lo is not None:
         if t.lo_open:
             with pytest.raises(InvalidInput) as info:
-                base.patched({t.name: t.lo})
+                base.patched({t.name: lo})
             assert str(info.value).startswith(f"{t.name}:")
         else:
-            assert base.patched({t.name: t.lo}).value(t.name) == t.lo
-        below = t.lo - max(1e-9, 1e-9 * abs(t.lo))
+            assert base.patched({t.name: lo}).value(t.name) == lo
+        below = lo - max(1e-9, 1e-9 * abs(lo))
         with pytest.raises(InvalidInput) as info:
             base.patched({t.name: below})
         assert str(info.value).startswith(f"{t.name}:")

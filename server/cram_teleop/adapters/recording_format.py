@@ -191,6 +191,7 @@ _SPACE_KEYS = (
     "security_distance_m",
     "damper_gain",
     "clearance_null_space_rate",
+    "security_distance_floor_m",
 )
 """Tunables of the velocity damper: a recording made before them ran with no environment,
 where they change nothing (their defaults rebuild it)."""

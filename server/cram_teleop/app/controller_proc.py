@@ -99,6 +99,7 @@ def build_controller(settings: ControllerSettings) -> Controller:
         rate_hz=settings.rate_hz,
         ee_speed_cap=settings.ee_speed_cap,
         ee_angular_speed_cap=settings.ee_angular_speed_cap,
+        security_distance_floor_m=settings.security_distance_floor_m,
     )
     q0 = np.asarray(settings.initial_q, dtype=float)
     checker = load_checker(settings, robot)

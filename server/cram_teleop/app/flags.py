@@ -16,6 +16,7 @@ from cram_teleop.control.config import (
     EE_SPEED_CAP,
     RATE_MAX_HZ,
     RATE_MIN_HZ,
+    SECURITY_DISTANCE_FLOOR_M,
 )
 from cram_teleop.control.tunables import RATE
 
@@ -63,6 +64,15 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="RAD_PER_S",
         help="hard cap of the end-effector angular speed [rad/s] "
         f"(default {EE_ANGULAR_SPEED_CAP:g})",
+    )
+    g.add_argument(
+        "--security-distance-floor",
+        dest="security_distance_floor_m",
+        type=float,
+        default=sup,
+        metavar="M",
+        help="hard floor of the security distance d_s [m] that no config patch can lower "
+        f"(default {SECURITY_DISTANCE_FLOOR_M:g})",
     )
     g.add_argument("--urdf", type=Path, default=sup, help="robot URDF (default: CRAM)")
     g.add_argument("--ee-frame", default=sup, help="end-effector frame of --urdf")

@@ -46,8 +46,9 @@ from cram_teleop.control.config import (
     EE_SPEED_CAP,
     RATE_MAX_HZ,
     RATE_MIN_HZ,
+    SECURITY_DISTANCE_FLOOR_M,
 )
-from cram_teleop.control.tunables import RATE
+from cram_teleop.control.tunables import RATE, tunable
 from cram_teleop.errors import InvalidInput
 
 __all__ = [
@@ -415,6 +416,14 @@ class ControllerSettings(ZenohSettings):
         gt=0.0,
         allow_inf_nan=False,
         description="hard cap of the end-effector angular speed [rad/s] (default 1.0)",
+    )
+    security_distance_floor_m: float = Field(
+        SECURITY_DISTANCE_FLOOR_M,
+        gt=0.0,
+        le=float(tunable("security_distance_m").hi),
+        allow_inf_nan=False,
+        description="hard floor of the security distance d_s [m]: PATCH /config cannot set "
+        "security_distance_m below it (default 0.005, the default d_s)",
     )
     urdf: Path | None = Field(None, description="robot URDF (default: CRAM)")
     ee_frame: str | None = Field(None, description="end-effector frame of --urdf")

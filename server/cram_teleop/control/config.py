@@ -7,7 +7,8 @@ The same check runs in the web process (before a patch is sent) and in the contr
 (before it is applied).
 
 Some bounds are not the operator's to change at run time (`SafetyCaps`): the robot's joint
-ranges and drive limits, and the end-effector speed caps, fixed when the process starts.
+ranges and drive limits, the end-effector speed caps and the floor of the security distance,
+fixed when the process starts.
 
 Names, units, ranges and defaults are the table of tunables (`control/tunables.py`): the
 checks here are generated from it, except those that depend on the robot (joint limits and
@@ -42,7 +43,14 @@ LAMBDA_MAX_M2 = float(tunable("lambda_max").hi)
 W_ENTRY_MAX = float(tunable("W").hi)
 """Upper bound of |W_ij| (weights are relative: only their ratios shape the ellipsoid)."""
 
-_CAP_ATTRS = {"ee_speed_cap": "ee_speed", "ee_angular_speed_cap": "ee_angular_speed"}
+SECURITY_DISTANCE_FLOOR_M = float(tunable("security_distance_floor_m").default)
+"""Default hard floor of the security distance d_s [m] (the table's default d_s)."""
+
+_CAP_ATTRS = {
+    "ee_speed_cap": "ee_speed",
+    "ee_angular_speed_cap": "ee_angular_speed",
+    "security_distance_floor_m": "security_distance_floor",
+}
 """The start-up caps (`startup_only` tunables) and their `SafetyCaps` attributes."""
 _NOT_TUNABLES = ("ik", "caps", "extra")
 """Fields of `ControllerConfig` that are not rows of the table."""
@@ -61,6 +69,7 @@ class SafetyCaps:
         a_max: the drive's acceleration limits (n,) [m/s^2, rad/s^2].
         ee_speed: the end-effector linear speed cap [m/s].
         ee_angular_speed: the end-effector angular speed cap [rad/s].
+        security_distance_floor: the least security distance d_s a patch may set [m].
     """
 
     q_min: tuple[float, ...]
@@ -71,6 +80,7 @@ class SafetyCaps:
     a_max: tuple[float, ...]
     ee_speed: float = EE_SPEED_CAP
     ee_angular_speed: float = EE_ANGULAR_SPEED_CAP
+    security_distance_floor: float = SECURITY_DISTANCE_FLOOR_M
 
     @classmethod
     def of(
@@ -78,15 +88,20 @@ class SafetyCaps:
         robot: Robot,
         ee_speed: float = EE_SPEED_CAP,
         ee_angular_speed: float = EE_ANGULAR_SPEED_CAP,
+        security_distance_floor: float = SECURITY_DISTANCE_FLOOR_M,
     ) -> SafetyCaps:
-        """The caps of `robot` (its description's limits) with the given speed caps.
+        """The caps of `robot` (its description's limits) with the given speed caps and
+        security-distance floor.
 
         Raises:
-            InvalidInput: a speed cap that is not a finite number > 0.
+            InvalidInput: a speed cap that is not a finite number > 0, a floor outside
+                its range.
         """
         for name, v in (("ee_speed_cap", ee_speed), ("ee_angular_speed_cap", ee_angular_speed)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < math.inf:
                 raise InvalidInput(f"{name}: expected a finite number > 0, got {v!r}")
+        floor_row = tunable("security_distance_floor_m")
+        _check_range(floor_row, _number(floor_row.name, security_distance_floor, " m"))
         lim = robot.limits
         return cls(
             q_min=tuple(lim.q_min.tolist()),
@@ -97,6 +112,7 @@ class SafetyCaps:
             a_max=tuple(lim.a_max.tolist()),
             ee_speed=float(ee_speed),
             ee_angular_speed=float(ee_angular_speed),
+            security_distance_floor=float(security_distance_floor),
         )
 
 
@@ -184,6 +200,7 @@ class ControllerConfig:
         *,
         ee_speed_cap: float = EE_SPEED_CAP,
         ee_angular_speed_cap: float = EE_ANGULAR_SPEED_CAP,
+        security_distance_floor_m: float = SECURITY_DISTANCE_FLOOR_M,
         **changes,
     ) -> ControllerConfig:
         """The table's defaults for a robot, with its drive limits.
@@ -194,12 +211,14 @@ class ControllerConfig:
             ee_speed_cap: hard cap of `ee_speed_max` [m/s], fixed for this configuration's
                 lifetime (the default speed is the smaller of the table's and the cap).
             ee_angular_speed_cap: hard cap of `ee_angular_speed_max` [rad/s].
+            security_distance_floor_m: hard floor of `security_distance_m` [m] (the default
+                d_s is the larger of the table's and the floor).
             **changes: a patch to apply (as `patched`).
 
         Raises:
             InvalidInput: a cap or a change is invalid (the message names it).
         """
-        caps = SafetyCaps.of(robot, ee_speed_cap, ee_angular_speed_cap)
+        caps = SafetyCaps.of(robot, ee_speed_cap, ee_angular_speed_cap, security_distance_floor_m)
         own = {f.name for f in fields(cls)} - set(_NOT_TUNABLES)
         values: dict[str, Any] = {"v_max": caps.v_max, "a_max": caps.a_max}
         ik: dict[str, Any] = {}
@@ -217,6 +236,8 @@ class ControllerConfig:
         for t in tunables():  # a default above its start-up cap comes down to the cap
             if t.capped_by is not None and t.name in values:
                 values[t.name] = min(values[t.name], getattr(caps, _CAP_ATTRS[t.capped_by]))
+            if t.floored_by is not None and t.name in values:  # and one below its floor up
+                values[t.name] = max(values[t.name], getattr(caps, _CAP_ATTRS[t.floored_by]))
         base = cls(ik=IKParams(**ik), caps=caps, extra=tuple(extra), **values)
         return base.patched(changes) if changes else base._validated()
 
@@ -277,6 +298,15 @@ class ControllerConfig:
                         f"{t.name}: {v:g}{unit} exceeds the cap of {cap:g}{unit} fixed at "
                         f"start-up (valid: (0, {cap:g}]{unit}; a higher cap needs "
                         f"{cap_row.flag} when the controller starts)"
+                    )
+            if t.floored_by is not None:
+                floor_row = tunable(t.floored_by)
+                floor = self.value(t.floored_by)
+                if v < floor:
+                    raise InvalidInput(
+                        f"{t.name}: {v:g}{unit} is below the floor of {floor:g}{unit} fixed at "
+                        f"start-up (valid: [{floor:g}, {t.hi:g}]{unit}; a lower floor needs "
+                        f"{floor_row.flag} when the controller starts)"
                     )
             _check_range(t, v)
         self._check_joint_rates()
@@ -440,8 +470,9 @@ class ControllerConfig:
 
     def to_json(self) -> dict:
         """Plain JSON-able dict: every tunable by its name, the IK ones nested under "ik"
-        (W as a 3x3 list, enums by value; the speed caps as `ee_speed_cap` and
-        `ee_angular_speed_cap`, which `from_json` reads back and `patched` refuses)."""
+        (W as a 3x3 list, enums by value; the start-up caps as `ee_speed_cap`,
+        `ee_angular_speed_cap` and `security_distance_floor_m`, which `from_json` reads back
+        and `patched` refuses)."""
         d: dict[str, Any] = {}
         ik: dict[str, Any] = {}
         for t in tunables():

@@ -53,6 +53,7 @@ class Tunable:
         startup_only: a safety cap fixed when the controller starts (a flag of its
             process), never changed by a patch.
         capped_by: name of the start-up cap bounding this one from above.
+        floored_by: name of the start-up floor bounding this one from below.
         flag: the command-line flag of a start-up cap.
         aliases: former names a patch still accepts.
         valid: the valid range in words, when it is not `[lo, hi]` (docs).
@@ -73,6 +74,7 @@ class Tunable:
     group: Group = "config"
     startup_only: bool = False
     capped_by: str | None = None
+    floored_by: str | None = None
     flag: str | None = None
     aliases: tuple[str, ...] = ()
     valid: str | None = None
@@ -359,8 +361,21 @@ TUNABLES: tuple[Tunable, ...] = (
         0.005,
         lo=0.0,
         hi=0.015,
+        floored_by="security_distance_floor_m",
+        valid="[`security_distance_floor_m`, 0.015] m",
         label="security distance d_s",
         tuning_tab=True,
+    ),
+    Tunable(
+        "security_distance_floor_m",
+        "m",
+        "hard floor of `security_distance_m`: no client can bring the guard's distance below it",
+        0.005,
+        lo=0.0,
+        hi=0.015,
+        lo_open=True,
+        startup_only=True,
+        flag="--security-distance-floor",
     ),
     Tunable(
         "damper_gain",
