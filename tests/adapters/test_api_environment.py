@@ -153,6 +153,10 @@ BAD = {
         FAR_BOX.replace('type="fixed"', 'type="revolute"'),
         "fixed",
     ),
+    "robot_link_name": (
+        env_urdf(obstacle('<box size="0.1 0.1 0.1"/>', name="link_3")),
+        "name of a robot link",
+    ),
     # finite, but its geometry overflows to inf and NaN (was a 500)
     "origin_1e308": (FAR_BOX.replace('xyz="0 0 3"', 'xyz="1e308 0 3"'), "at most 100 m"),
     "size_1e308": (env_urdf(obstacle('<box size="1e308 1 1"/>')), "at most 100 m"),
@@ -185,6 +189,17 @@ def test_a_bad_environment_is_422_naming_the_problem_and_the_old_one_stays(api, 
     r = api.put("/api/v1/environment", content=text, headers=XML)
     assert r.status_code == 422, r.text
     assert says in r.json()["message"]
+    assert sent_environments(stopped) == []
+    assert api.get("/api/v1/environment", headers=AUTH).json()["name"] == "wing_bay"
+
+
+def test_a_put_without_the_token_or_in_another_encoding_is_refused_and_nothing_is_sent(
+    api, stopped, bay
+):
+    r = api.put("/api/v1/environment", content=FAR_BOX, headers={"Content-Type": "application/xml"})
+    assert r.status_code == 401
+    r = api.put("/api/v1/environment", content=FAR_BOX.encode("utf-16"), headers=XML)
+    assert r.status_code == 422 and "not UTF-8" in r.json()["message"]
     assert sent_environments(stopped) == []
     assert api.get("/api/v1/environment", headers=AUTH).json()["name"] == "wing_bay"
 
