@@ -13,6 +13,8 @@ from cram_teleop.adapters.scene.space_view import (
     AT_SECURITY_RGB,
     FAR_RGB,
     NEAR_RGB,
+    OBSTACLE_OPACITY,
+    OBSTACLE_RGB,
     clearance_rgb,
 )
 from cram_teleop.control.lease import ControlLease
@@ -71,6 +73,84 @@ def test_every_obstacle_of_the_environment_has_a_handle(scene, port):
     np.testing.assert_allclose(h.dimensions, ceiling.size)
     np.testing.assert_allclose(h.position, ceiling.T_base_obstacle[:3, 3])
     assert 0.0 < h.opacity < 1.0  # translucent
+
+
+# A tetrahedron (file units), its faces wound outward, for the mesh obstacle.
+TET_V = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+TET_F = [(0, 2, 1), (0, 1, 3), (0, 3, 2), (1, 2, 3)]
+SCALE = (0.1, 0.2, 0.3)
+JOINT_XYZ, JOINT_RPY = (0.4, -0.2, 1.1), (0.0, 0.0, 0.6)  # the link's fixed joint
+COL_XYZ, COL_RPY = (0.05, 0.02, -0.1), (0.3, -0.4, 0.2)  # the <collision> origin
+
+
+def _write_mesh(path, fmt: str) -> None:
+    if fmt == "obj":
+        rows = [f"v {x} {y} {z}" for x, y, z in TET_V] + [
+            f"f {a + 1} {b + 1} {c + 1}" for a, b, c in TET_F
+        ]
+    else:  # ASCII STL: each facet lists its corners
+        rows = ["solid tet"]
+        for face in TET_F:
+            rows += ["facet normal 0 0 0", "outer loop"]
+            rows += [f"vertex {x} {y} {z}" for x, y, z in TET_V[list(face)]]
+            rows += ["endloop", "endfacet"]
+        rows.append("endsolid tet")
+    path.write_text("\n".join(rows) + "\n", encoding="utf-8")
+
+
+def _rotation(rpy) -> np.ndarray:
+    """URDF's rpy: R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    r, p, y = rpy
+    rx = np.array([[1, 0, 0], [0, np.cos(r), -np.sin(r)], [0, np.sin(r), np.cos(r)]])
+    ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
+    rz = np.array([[np.cos(y), -np.sin(y), 0], [np.sin(y), np.cos(y), 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def _quat_matrix(wxyz) -> np.ndarray:
+    w, x, y, z = np.asarray(wxyz, dtype=float) / np.linalg.norm(wxyz)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+@pytest.mark.parametrize("fmt", ["obj", "stl"])
+def test_a_mesh_of_the_start_up_file_is_drawn_scaled_at_its_urdf_pose(scene, port, tmp_path, fmt):
+    _write_mesh(tmp_path / f"tet.{fmt}", fmt)
+    v3 = " ".join
+    (tmp_path / "env.urdf").write_text(
+        '<?xml version="1.0"?>\n<robot name="tet_env">\n  <link name="root"/>\n'
+        '  <link name="tet"><collision>'
+        f'<origin xyz="{v3(map(str, COL_XYZ))}" rpy="{v3(map(str, COL_RPY))}"/>'
+        f'<geometry><mesh filename="tet.{fmt}" scale="{v3(map(str, SCALE))}"/></geometry>'
+        "</collision></link>\n"
+        '  <joint name="tet_j" type="fixed"><parent link="root"/><child link="tet"/>'
+        f'<origin xyz="{v3(map(str, JOINT_XYZ))}" rpy="{v3(map(str, JOINT_RPY))}"/></joint>\n'
+        "</robot>\n",
+        encoding="utf-8",
+    )
+    port.environment = LoadedEnvironment(load_environment(tmp_path / "env.urdf"), "env.urdf")
+    port.push(port.make_status(HOME_Q, environment="tet_env", clearance=clearance(0.2)))
+    assert wait_until(lambda: set(scene.space.obstacles) == {"tet"})
+    h = scene.space.obstacles["tet"]
+    # The closed form: base <- joint origin <- collision origin <- scale <- file vertex.
+    R_joint, R_col = _rotation(JOINT_RPY), _rotation(COL_RPY)
+    p_base = np.asarray(JOINT_XYZ) + R_joint @ np.asarray(COL_XYZ)
+    expected = (R_joint @ R_col @ (TET_V * SCALE).T).T + p_base
+    drawn = (_quat_matrix(h.wxyz) @ np.asarray(h.vertices, dtype=float).T).T + h.position
+    # float32 vertices and pose of metre-sized values: rounding below 1e-6 m.
+    gaps = np.linalg.norm(drawn[:, None, :] - expected[None, :, :], axis=2)  # (drawn, file)
+    nearest = gaps.argmin(axis=1)
+    assert np.all(gaps.min(axis=1) < 1e-6)  # every drawn corner is a file corner, placed
+    assert set(nearest) == set(range(len(TET_V)))  # and every file corner is drawn
+    faces = {frozenset(nearest[list(f)]) for f in np.asarray(h.faces)}
+    assert faces == {frozenset(f) for f in TET_F}
+    assert h.color == OBSTACLE_RGB and h.opacity == OBSTACLE_OPACITY  # as the primitives
+    assert "not drawn" not in scene.space.gauge.content
 
 
 def test_a_new_environment_is_drawn_in_place_of_the_old(scene, port):

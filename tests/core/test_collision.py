@@ -266,6 +266,38 @@ def test_sphere_against_a_box_wall_is_the_gap_minus_the_radius(tmp_path):
         assert c.points_base == pytest.approx(np.array([d.p_link_base, d.p_other_base]))
 
 
+def _write_unit_cube_obj(path: Path) -> None:
+    """The cube [-0.5, 0.5]^3 as 12 triangles (an OBJ file)."""
+    corners = [(x, y, z) for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)]
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    rows = [f"v {x} {y} {z}" for x, y, z in corners]
+    for a, b, c, d in quads:
+        rows += [f"f {a + 1} {b + 1} {c + 1}", f"f {a + 1} {c + 1} {d + 1}"]
+    path.write_text("\n".join(rows) + "\n", encoding="utf-8")
+
+
+def test_sphere_against_a_scaled_turned_mesh_wall_is_the_gap_minus_the_radius(tmp_path):
+    _write_unit_cube_obj(tmp_path / "cube.obj")
+    # Scaled to 2 x 0.1 x 2 m, then turned a quarter about z: 0.1 m along x, face at x = 0.55.
+    wall = _fixed(
+        "wall",
+        '<mesh filename="cube.obj" scale="2 0.1 2"/>',
+        xyz="0.6 0 0",
+        rpy=f"0 0 {math.pi / 2}",
+    )
+    (tmp_path / "env.urdf").write_text(_env(wall), encoding="utf-8")
+    robot_path = tmp_path / "robot.urdf"
+    robot_path.write_text(SLIDER, encoding="utf-8")
+    env = collision.load_environment(tmp_path / "env.urdf")
+    checker = CollisionChecker(load_robot(robot_path, "ball"), env, urdf_path=robot_path)
+    for x in (-0.5, 0.0, 0.3, 0.49):
+        c = checker.clearance(np.array([x, 0.0]))
+        # coal's sphere-triangle distance is exact up to its GJK tolerance (1e-6 by default)
+        assert c.min_m == pytest.approx(0.55 - x - 0.05, abs=1e-6)
+        assert c.pair == ("ball", "wall")
+        assert c.points_base[1][0] == pytest.approx(0.55, abs=1e-6)  # on the wall's face
+
+
 def test_penetration_is_negative_by_the_depth(tmp_path):
     wall = _fixed("wall", '<box size="0.1 2 2"/>', xyz="0.6 0 0")
     checker = _checker(tmp_path, SLIDER, "ball", _env(wall))

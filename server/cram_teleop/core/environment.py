@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import tomllib
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, NamedTuple
 
@@ -83,6 +83,11 @@ class Obstacle:
         T_base_obstacle: pose of the shape's frame in the base frame {1}, (4, 4), read-only.
             A cylinder's axis is its frame's z axis.
         mesh_path: the mesh file for kind "mesh", else None.
+        mesh_vertices: kind "mesh": the triangles' corners in the shape's frame, scale
+            applied (the mesh the checker measures, as Pinocchio loaded it) [m], (n, 3),
+            read-only; else None.
+        mesh_faces: kind "mesh": each triangle's corners (rows of `mesh_vertices`), (m, 3),
+            read-only; else None.
     """
 
     name: str
@@ -90,6 +95,8 @@ class Obstacle:
     size: tuple[float, ...]
     T_base_obstacle: np.ndarray
     mesh_path: str | None = None
+    mesh_vertices: np.ndarray | None = field(default=None, repr=False, compare=False)
+    mesh_faces: np.ndarray | None = field(default=None, repr=False, compare=False)
 
 
 @dataclass(frozen=True)
@@ -517,7 +524,8 @@ def parse_environment(
         _check_extent(placement.translation, f"{source} obstacle {name!r}")
         T = placement.homogeneous.copy()
         T.setflags(write=False)
-        obstacles.append(Obstacle(name, kind, size, T, mesh))
+        triangles = _triangles(obj.geometry) if kind == "mesh" else (None, None)
+        obstacles.append(Obstacle(name, kind, size, T, mesh, *triangles))
         env_geom.addGeometryObject(pin.GeometryObject(name, 0, 0, placement, obj.geometry))
     geom_links = {s[0] for s in shapes}
     points = {}
@@ -536,6 +544,18 @@ def parse_environment(
         geometry=env_geom,
         urdf=urdf_text,
     )
+
+
+def _triangles(bvh) -> tuple[np.ndarray, np.ndarray]:
+    """A loaded mesh's (vertices [m] (n, 3), faces (m, 3)), read-only: coal's BVH model of
+    it (scale applied by the loader), one Python call per triangle (coal gives no array)."""
+    vertices = np.array(bvh.vertices(), dtype=float).reshape(-1, 3)
+    faces = np.array(
+        [[t[0], t[1], t[2]] for t in map(bvh.tri_indices, range(bvh.num_tris))], dtype=np.int32
+    ).reshape(-1, 3)
+    vertices.setflags(write=False)
+    faces.setflags(write=False)
+    return vertices, faces
 
 
 def load_environment(path: str | Path, *, allow_meshes: bool = True) -> Environment:

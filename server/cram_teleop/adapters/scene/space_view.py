@@ -1,10 +1,11 @@
 """The confined space in the scene: the environment's obstacles, the closest pair, a gauge.
 
 `SpaceView` draws the environment in force (`ControllerPort.environment`) translucent under
-``/environment`` (boxes, cylinders and spheres; a mesh is listed in the gauge, not drawn),
-and redraws it whenever that environment changes (a PUT or DELETE /environment, a
-restarted controller). The status's `clearance` is drawn as a line between the pair's two
-closest points, coloured by `clearance_rgb`, and shown in the Control tab's gauge in mm.
+``/environment`` (boxes, cylinders, spheres, and a start-up file's meshes as the triangles
+the checker measures: `Obstacle.mesh_vertices`, `mesh_faces`), and redraws it whenever that
+environment changes (a PUT or DELETE /environment, a restarted controller). The status's
+`clearance` is drawn as a line between the pair's two closest points, coloured by
+`clearance_rgb`, and shown in the Control tab's gauge in mm.
 Only the scene thread calls `draw`; every write goes through a `HandleWriter`.
 """
 
@@ -121,7 +122,15 @@ class SpaceView:
                     h = scene.add_cylinder(name, radius=ob.size[0], height=ob.size[1], **common)
                 elif ob.kind == "sphere":
                     h = scene.add_icosphere(name, radius=ob.size[0], subdivisions=3, **common)
-                else:
+                elif ob.mesh_vertices is not None and len(ob.mesh_faces):
+                    h = scene.add_mesh_simple(
+                        name,
+                        vertices=np.asarray(ob.mesh_vertices, dtype=np.float32),
+                        faces=np.asarray(ob.mesh_faces, dtype=np.uint32),
+                        side="double",  # a triangle soup need not be closed or wound outward
+                        **common,
+                    )
+                else:  # a mesh without triangles
                     skipped.append(ob.name)
                     continue
                 self.obstacles[ob.name] = h
