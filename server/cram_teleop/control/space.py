@@ -208,6 +208,8 @@ class SpaceGuard:
     def _project(self, robot, limits, q, dq, dt, box, J, speeds, rows) -> np.ndarray | None:
         """The nearest step to `dq` meeting the rows (problem (2) of `core.damper`), within
         the speed limits; zeros when none does; None when `dq` meets them already."""
+        if rows.G.shape[0] == 0 or satisfied(rows, dq):
+            return None  # `project_step`'s own first test, before its metric is built
         scale = limits.v_max * dt
         v_lim, w_lim = speeds[0] * dt, speeds[1] * dt
         task = TASK_WEIGHT * np.vstack([J[:3] / v_lim, J[3:] / w_lim])

@@ -256,6 +256,7 @@ class CollisionChecker:
         self._jacobians_at: bytes | None = None  # the q of `_data`'s joint Jacobians
         self._joint_jacobians: dict[int, tuple[np.ndarray, ...]] = {}  # at `_jacobians_at`
         self._joint_of = [o.parentJoint for o in gm.geometryObjects]
+        self._fixed_jacobian = _readonly(np.zeros((3, model.nv)))  # a point of the base
         self._exact: dict[int, object] = {}
         # The robot's fixed geometry against the environment: checked once.
         if static:
@@ -335,20 +336,22 @@ class CollisionChecker:
     def _pair_distance(self, k: int, gradient: bool, within_m: float = math.inf):
         """Pair k's distance (shapes placed by `_update`), or None when not below `within_m`
         (checked before anything else is built: most candidates of the broad phase are)."""
-        p = self._pairs[k]
         r = self._exact_distance(k)
-        if not r.min_distance < within_m:
+        d = r.min_distance
+        if not d < within_m:
             return None
+        p = self._pairs[k]
         p_a = np.array(r.getNearestPoint1(), dtype=float)
         p_b = np.array(r.getNearestPoint2(), dtype=float)
         normal = np.array(r.normal, dtype=float)
         grad = None
         if gradient:
             grad = normal @ (self._point_jacobian(p.b, p_b) - self._point_jacobian(p.a, p_a))
-        for v in (p_a, p_b, normal):
-            v.setflags(write=False)
+        p_a.setflags(write=False)
+        p_b.setflags(write=False)
+        normal.setflags(write=False)
         return PairDistance(
-            distance_m=float(r.min_distance),
+            distance_m=float(d),
             link=self._link[p.a],
             other=self._link[p.b],
             kind=p.kind,
@@ -362,7 +365,7 @@ class CollisionChecker:
         """(3, n) Jacobian of the velocity of the point p_base fixed on shape g's body."""
         joint = self._joint_of[g]
         if joint == 0:
-            return np.zeros((3, self._model.nv))
+            return self._fixed_jacobian
         cached = self._joint_jacobians.get(joint)
         if cached is None:  # once per joint and configuration (`distances` clears them)
             J = pin.getJointJacobian(self._model, self._data, joint, pin.LOCAL_WORLD_ALIGNED)
@@ -383,7 +386,6 @@ class CollisionChecker:
         best_r = None
         if lower.shape[0] == 0:
             return Clearance(math.inf, ("", ""), np.full((2, 3), np.nan))
-        order = np.argsort(lower)
         # The result is the first pair in this order (the spheres' bound) whose distance is
         # the least. A pair whose tighter bound exceeds some pair's exact distance cannot
         # be it: those are left out first, the rest visited in order; a pair whose tighter
@@ -393,7 +395,10 @@ class CollisionChecker:
         # bounding spheres allow 72 mm).
         tights = self._tight
         upper = self._exact_distance(int(np.argmin(tights))).min_distance
-        order = order[(tights[order] <= upper) | (tights[order] <= 0.0)]
+        # (the few pairs left, sorted by the spheres' bound: sorting all of them cost more
+        # than the rest of the search)
+        kept = np.flatnonzero((tights <= upper) | (tights <= 0.0))
+        order = kept[np.argsort(lower[kept], kind="stable")]
         for k, bound, tight in zip(
             order.tolist(), lower[order].tolist(), tights[order].tolist(), strict=True
         ):

@@ -121,7 +121,7 @@ def damper_rows(
 
 def satisfied(rows: DamperRows, dq: np.ndarray, tol_m: float = 0.0) -> bool:
     """Whether `dq` satisfies every row of (1), within `tol_m` [m]."""
-    return bool(np.all(rows.G @ dq >= rows.b - tol_m))
+    return bool((rows.G @ dq >= rows.b - tol_m).all())
 
 
 def project_step(
