@@ -395,7 +395,7 @@ class CollisionChecker:
         # bounding spheres allow 72 mm).
         tights = self._tight
         upper = self._exact_distance(int(np.argmin(tights))).min_distance
-        # (the few pairs left, sorted by the spheres' bound: sorting all of them cost more
+        # (only the few pairs left are sorted, ties by index: sorting all of them cost more
         # than the rest of the search)
         kept = np.flatnonzero((tights <= upper) | (tights <= 0.0))
         order = kept[np.argsort(lower[kept], kind="stable")]
