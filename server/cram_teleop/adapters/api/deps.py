@@ -17,8 +17,9 @@ from typing import Annotated
 from fastapi import Depends, Header, HTTPException
 from starlette.requests import HTTPConnection
 
-from cram_teleop.adapters.api.models import CLIENT_ID_PATTERN, StateOut, json_safe
+from cram_teleop.adapters.api.models import CLIENT_ID_PATTERN, StateOut
 from cram_teleop.adapters.api.security import OriginPolicy
+from cram_teleop.adapters.api.status_cache import StatusCache, StatusEntry, state_body
 from cram_teleop.control.lease import ControlLease
 from cram_teleop.control.ports import CONTROLLER_TIMEOUT_S, ControllerPort
 from cram_teleop.core.robot import Robot
@@ -78,14 +79,21 @@ class ApiContext:
     robot: Robot | None = None
     urdf_path: Path | None = None
     status_clock: StatusClock = field(init=False)
+    status_cache: StatusCache = field(init=False)
 
     def __post_init__(self) -> None:
         self.status_clock = StatusClock(self.clock)
+        self.status_cache = StatusCache()
+
+    def status_entry(self) -> StatusEntry | None:
+        """The newest controller status with its derived forms (built once per status)."""
+        s = self.client.status
+        return None if s is None else self.status_cache.entry(s)
 
     def status(self) -> dict | None:
-        """The newest controller status, NaN-free, or None."""
-        s = self.client.status
-        return None if s is None else json_safe(s)
+        """The newest controller status, NaN-free, or None (shared: do not change it)."""
+        entry = self.status_entry()
+        return None if entry is None else entry.safe
 
     def check_lease(self, cid: str) -> None:
         """Allow a mutating call from `cid`: it holds the lease, or nobody does (then it takes
@@ -101,20 +109,28 @@ class ApiContext:
         else:
             self.lease.check(cid, now)
 
-    def require_status(self) -> dict:
-        """The newest status, or a 503 saying there is none."""
-        s = self.status()
-        if s is None:
+    def require_entry(self) -> StatusEntry:
+        """The newest status's entry, or a 503 saying there is none."""
+        entry = self.status_entry()
+        if entry is None:
             raise HTTPException(
                 status_code=503,
                 detail="no status from the controller yet: is the controller process running?",
             )
-        return s
+        return entry
+
+    def require_status(self) -> dict:
+        """The newest status (shared: do not change it), or a 503 saying there is none."""
+        return self.require_entry().safe
 
     def require_connected(self) -> dict:
         """The newest status of a running controller, or a 503 saying it is gone."""
-        s = self.require_status()
-        if s.get("controller_connected") is False:
+        return self.require_connected_entry().safe
+
+    def require_connected_entry(self) -> StatusEntry:
+        """The newest status's entry of a running controller, or a 503 saying it is gone."""
+        entry = self.require_entry()
+        if entry.safe.get("controller_connected") is False:
             age = self.status_clock.age()
             since = "" if age is None else f" (no status for {age:.1f} s)"
             raise HTTPException(
@@ -122,17 +138,28 @@ class ApiContext:
                 detail=f"the controller is gone{since}: it is restarting or not running; "
                 "it comes back stopped and needs POST /api/v1/enable",
             )
-        return s
+        return entry
 
-    def state(self, status: dict) -> StateOut:
-        """The state response for a status dict."""
+    def _per_request(self) -> dict:
         age = self.status_clock.age()
-        extra = {
+        return {
             "age_s": age,
             "fresh": age is not None and age <= FRESH_S,
             "lease_holder": self.lease.holder(self.clock()),
         }
-        return StateOut.model_validate({**status, **extra})
+
+    def state(self, status: dict) -> StateOut:
+        """The state response for a status dict (the model; `state_json` is the fast path)."""
+        return StateOut.model_validate({**status, **self._per_request()})
+
+    def state_json(self, entry: StatusEntry) -> bytes:
+        """The state response's JSON for a status entry: what `state(entry.safe)` serialises
+        to, the status's part serialised once per status.
+
+        Raises:
+            pydantic.ValidationError: the status does not validate.
+        """
+        return state_body(entry.state_head(), **self._per_request())
 
 
 def context_of(conn: HTTPConnection) -> ApiContext:
@@ -168,7 +195,13 @@ ClientId = Annotated[str, Depends(client_id)]
 def require_enabled(ctx: ApiContext) -> dict:
     """The status, or a 409 when the controller would drop motion (stopped, drive lost), or
     a 503 when it is gone."""
-    s = ctx.require_connected()
+    return require_enabled_entry(ctx).safe
+
+
+def require_enabled_entry(ctx: ApiContext) -> StatusEntry:
+    """The status's entry, or a 409 / 503 as `require_enabled`."""
+    entry = ctx.require_connected_entry()
+    s = entry.safe
     if not s.get("enabled", False):
         code = s.get("code")
         raise HTTPException(
@@ -176,4 +209,4 @@ def require_enabled(ctx: ApiContext) -> dict:
             detail=f"the controller is not enabled (status {code}): "
             "POST /api/v1/enable first (after a stop or a drive loss)",
         )
-    return s
+    return entry

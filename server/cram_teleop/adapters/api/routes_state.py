@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter, HTTPException, Request, Response
 from pydantic import ValidationError
 
 from cram_teleop import __version__
-from cram_teleop.adapters.api.deps import Ctx
+from cram_teleop.adapters.api.deps import Ctx, context_of
 from cram_teleop.adapters.api.models import InfoOut, StateOut, responses
 
 API_PREFIX = "/api/v1"
@@ -15,12 +15,13 @@ router = APIRouter(tags=["state"], responses=responses(401))
 
 
 @router.get("/state", response_model=StateOut, responses=responses(503))
-async def get_state(ctx: Ctx) -> StateOut:
+async def get_state(request: Request) -> Response:
     """Commanded and measured joints, the end-effector pose, the target, every measure and
     lambda, the errors, status code and mode, drive connection, loop rate and tick count."""
-    status = ctx.require_status()
-    try:
-        return ctx.state(status)
+    ctx = context_of(request)  # not the `Ctx` dependency: one fewer to solve per request
+    entry = ctx.require_entry()
+    try:  # the body as `StateOut` serialises it, the status's part built once per status
+        return Response(content=ctx.state_json(entry), media_type="application/json")
     except ValidationError as exc:
         raise HTTPException(
             status_code=503,

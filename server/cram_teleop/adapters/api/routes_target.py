@@ -9,7 +9,7 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Response
 from fastapi.concurrency import run_in_threadpool
 
-from cram_teleop.adapters.api.deps import ClientId, Ctx, require_enabled
+from cram_teleop.adapters.api.deps import ClientId, Ctx, require_enabled_entry
 from cram_teleop.adapters.api.models import (
     Pose,
     StatusOut,
@@ -78,7 +78,7 @@ async def put_target(
     wait also ends early when the arm is stopped, the drive is lost, or another target or
     a jog supersedes this one. 202 without `wait`, 200 with it.
     """
-    status = parse_status(require_enabled(ctx))
+    status = require_enabled_entry(ctx).parsed
     ctx.check_lease(cid)
     target = pose.to_json()
     ctx.client.send_target(target, cid)

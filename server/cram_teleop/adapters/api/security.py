@@ -20,11 +20,10 @@ import asyncio
 import json
 import secrets
 from collections.abc import Iterable
-from typing import Annotated
 from urllib.parse import urlsplit
 
-from fastapi import Depends, HTTPException, Request
-from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi import HTTPException, Request
+from fastapi.security import HTTPBearer
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from cram_teleop.adapters.api.jsonlimits import JsonLimitError, parse_json
@@ -37,11 +36,6 @@ SUBPROTOCOL = "cram.v1"
 BEARER_PREFIX = "bearer."
 LOOPBACK = ("127.0.0.1", "localhost", "[::1]")
 WILDCARD = ("0.0.0.0", "::", "[::]", "")
-
-bearer_scheme = HTTPBearer(
-    auto_error=False,
-    description="the token printed by `cram-teleop serve` (or set with --token / CRAM_TOKEN)",
-)
 
 
 def token_matches(presented: str | None, expected: str) -> bool:
@@ -56,16 +50,27 @@ def _unauthorized(detail: str, error: str | None = None) -> HTTPException:
     return HTTPException(status_code=401, detail=detail, headers={"WWW-Authenticate": challenge})
 
 
-async def require_token(
-    request: Request,
-    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
-) -> None:
-    """Dependency: refuse the request (401) unless it carries the right bearer token."""
-    expected: str = request.app.state.cram.token
-    if credentials is None:
-        raise _unauthorized("missing bearer token: send 'Authorization: Bearer <token>'")
-    if not token_matches(credentials.credentials, expected):
-        raise _unauthorized("invalid bearer token", "invalid_token")
+class TokenBearer(HTTPBearer):
+    """Dependency: refuse the request (401) unless it carries the right bearer token.
+
+    One dependency that both reads the header (as `HTTPBearer`, which documents the scheme
+    in OpenAPI) and checks it: a request solves one dependency for authentication, not two.
+    """
+
+    async def __call__(self, request: Request) -> None:  # type: ignore[override]
+        credentials = await super().__call__(request)  # None when absent (auto_error off)
+        expected: str = request.app.state.cram.token
+        if credentials is None:
+            raise _unauthorized("missing bearer token: send 'Authorization: Bearer <token>'")
+        if not token_matches(credentials.credentials, expected):
+            raise _unauthorized("invalid bearer token", "invalid_token")
+
+
+require_token = TokenBearer(
+    auto_error=False,
+    scheme_name="HTTPBearer",
+    description="the token printed by `cram-teleop serve` (or set with --token / CRAM_TOKEN)",
+)
 
 
 def websocket_credentials(
@@ -211,6 +216,7 @@ class BodyGuardMiddleware:
             return
         max_bytes = self.path_limits.get(scope.get("path", ""), self.max_bytes)
         too_large = f"request body exceeds {max_bytes} bytes"
+        has_body = False
         for name, value in scope.get("headers", ()):
             if name == b"content-length":
                 try:
@@ -221,6 +227,13 @@ class BodyGuardMiddleware:
                 if length > max_bytes:
                     await self._reply(send, 413, too_large)
                     return
+                has_body = has_body or length > 0
+            elif name == b"transfer-encoding":
+                has_body = True
+        if not has_body and scope.get("http_version") in ("1.0", "1.1"):
+            # HTTP/1: no Content-Length (or 0) and no Transfer-Encoding is no body at all
+            await self.app(scope, receive, send)
+            return
         chunks: list[bytes] = []
         total = 0
         try:

@@ -233,10 +233,10 @@ class StreamSession:
         loop = self._loop
         next_at = loop.time()
         while True:
-            status = self.ctx.status()
-            if status is not None:
+            entry = self.ctx.status_entry()
+            if entry is not None:
                 try:
-                    state = self.ctx.state(status).model_dump_json(by_alias=True)
+                    state = self.ctx.state_json(entry).decode()
                 except ValidationError:
                     await self.error(503, "malformed status from the controller")
                 else:
