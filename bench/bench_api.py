@@ -6,6 +6,12 @@ one per thread) and prints requests per second, p50/p99 latency and the server (
 process's CPU time per request for each endpoint (the last only for a server it started)::
 
     .venv/bin/python bench/bench_api.py --requests 2000 --concurrency 4
+
+Server CPU is the user + system time of the serve process (its own threads; the controller
+and the drive simulator are other processes), read from /proc before and after the timed
+requests. The process also works while idle (it receives ~100 statuses a second):
+"net" subtracts that background rate, measured for `--idle-s` before the load, times the
+load's wall time. The load generator runs in this process, so none of its cost is counted.
 """
 
 from __future__ import annotations
@@ -33,7 +39,7 @@ def run_load(
     concurrency: int,
     expect_status: int,
     cpu_s: Callable[[], float] | None = None,
-) -> tuple[float, np.ndarray, float]:
+) -> tuple[float, np.ndarray, float, float]:
     """Send `requests` requests over `concurrency` threads.
 
     Args:
@@ -41,7 +47,7 @@ def run_load(
 
     Returns:
         (requests per second, latencies [s] of every request, server CPU time [s] spent
-        while the timed requests ran, NaN when `cpu_s` is None).
+        while the timed requests ran (NaN when `cpu_s` is None), their wall time [s]).
     """
     per_thread = [
         requests // concurrency + (i < requests % concurrency) for i in range(concurrency)
@@ -78,7 +84,7 @@ def run_load(
     if errors:
         raise SystemExit(f"{len(errors)} unexpected answers, first: {errors[0]}")
     flat = np.array([x for per in latencies for x in per])
-    return requests / wall, flat, cpu
+    return requests / wall, flat, cpu, wall
 
 
 def process_cpu_s(pid: int) -> float:
@@ -94,6 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--token", help="its token (with --url)")
     parser.add_argument("--requests", type=int, default=2000, help="per endpoint (2000)")
     parser.add_argument("--concurrency", type=int, default=4, help="client threads (4)")
+    parser.add_argument(
+        "--idle-s", type=float, default=3.0, help="background CPU measured this long (3 s)"
+    )
     args = parser.parse_args(argv)
     if args.requests < args.concurrency or args.concurrency < 1:
         parser.error("need --requests >= --concurrency >= 1")
@@ -112,8 +121,8 @@ def main(argv: list[str] | None = None) -> int:
         pid = server.proc.pid
         cpu_s = lambda: process_cpu_s(pid)  # noqa: E731
         c0 = cpu_s()
-        time.sleep(2.0)
-        idle_ms_per_s = 1e3 * (cpu_s() - c0) / 2.0
+        time.sleep(args.idle_s)
+        idle_ms_per_s = 1e3 * (cpu_s() - c0) / args.idle_s
     try:
         with httpx.Client(
             base_url=url + "/api/v1", headers={"Authorization": f"Bearer {token}"}, timeout=10
@@ -126,9 +135,10 @@ def main(argv: list[str] | None = None) -> int:
         ]
         rows = []
         for name, request, status in cases:
-            rps, lat, cpu = run_load(
+            rps, lat, cpu, wall = run_load(
                 request, base, token, args.requests, args.concurrency, status, cpu_s
             )
+            net = cpu - 1e-3 * idle_ms_per_s * wall
             rows.append(
                 (
                     name,
@@ -138,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
                     1e3 * float(np.percentile(lat, 99)),
                     1e3 * statistics.fmean(lat),
                     1e3 * cpu / len(lat),
+                    1e3 * net / len(lat),
                 )
             )
     finally:
@@ -149,14 +160,15 @@ def main(argv: list[str] | None = None) -> int:
         f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}"
     )
     print(
-        "server CPU = user + system time of the serve (web) process per request, its "
-        f"background work included (idle: {idle_ms_per_s:.1f} ms of CPU per s)"
+        "server CPU = user + system time of the serve (web) process per request; net = "
+        f"less its background rate (idle: {idle_ms_per_s:.1f} ms of CPU per s)"
     )
     header = f"{'endpoint':<12} {'requests':>8} {'req/s':>8} {'p50 [ms]':>9} {'p99 [ms]':>9} "
-    print(header + f"{'mean [ms]':>9} {'server CPU [ms]':>15}")
-    for name, n, rps, p50, p99, mean, cpu_ms in rows:
+    print(header + f"{'mean [ms]':>9} {'server CPU [ms]':>15} {'net [ms]':>8}")
+    for name, n, rps, p50, p99, mean, cpu_ms, net_ms in rows:
         print(
-            f"{name:<12} {n:>8d} {rps:>8.0f} {p50:>9.2f} {p99:>9.2f} {mean:>9.2f} {cpu_ms:>15.2f}"
+            f"{name:<12} {n:>8d} {rps:>8.0f} {p50:>9.2f} {p99:>9.2f} {mean:>9.2f} "
+            f"{cpu_ms:>15.3f} {net_ms:>8.3f}"
         )
     return 0
 

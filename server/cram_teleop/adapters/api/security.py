@@ -180,7 +180,8 @@ class BodyGuardMiddleware:
 
     Checks the Content-Length header, then reads the body (at most `max_bytes` + one chunk)
     and replays it to the application. `path_limits` gives other limits for exact paths
-    (`PUT /environment`: a URDF of 1 MiB).
+    (`PUT /environment`: a URDF of 1 MiB). An HTTP/1 request that has no body (no
+    Content-Length or 0, no Transfer-Encoding: `GET /state`) is passed on as it is.
     """
 
     def __init__(
