@@ -16,6 +16,10 @@ Optional load (`--load`): `serve` with the viser scene, three headless Chromium 
 the scene and ~200 requests/s on the API, to compare the loop's jitter with and without.
 
     python bench/bench_loop.py [--seconds 10] [--trials 40] [--controls 10] [--load]
+        [--environment robot_description/environments/wing_bay.urdf]
+
+With `--environment FILE`, the load part runs twice in the same run: serve without an
+environment, then serve in FILE (the clearance, the damper and the guard on every tick).
 """
 
 from __future__ import annotations
@@ -397,7 +401,45 @@ def fmt_ms(value_ms: float) -> str:
     return f"{value_ms:.2f} ms" if math.isfinite(value_ms) else "timeout"
 
 
-def main(seconds: float = 10.0, trials: int = 40, controls: int = 10, load: bool = False) -> int:
+def run_load(seconds: float, env: str | None) -> None:
+    """serve at 500 Hz (with `--environment env` if given): its loop at rest, then under
+    three browsers on the scene and ~200 requests/s on the API."""
+    token = "benchtoken123"
+    api, viser, zport = free_port(), free_port(), free_port()
+    extra = ("--environment", env) if env else ()
+    serve = spawn_serve(api, viser, zport, token, *extra)
+    where = f", in {os.path.basename(env)}" if env else ""
+    try:
+        with open_session("peer", [], [f"tcp/127.0.0.1:{zport}"]) as session:
+            client = ControllerClient(session, "cram")
+            if client.wait_status(lambda s: s["drive_connected"] and s["enabled"], 60) is None:
+                raise SystemExit(f"serve did not start: {client.status}")
+            base = sample_loop(client, seconds)
+            print(
+                f"| 500 Hz, serve with scene, no clients{where} | {base['rate_hz']:.1f} | {base['median_ms']:.3f} | {base['p99_ms']:.3f} | {base['max_ms']:.3f} |"
+            )
+            stop, threads = start_load(api, viser, token, seconds)
+            time.sleep(3)
+            loaded = sample_loop(client, seconds)
+            stop.set()
+            print(
+                f"| 500 Hz, 3 browsers + 200 req/s API{where} | {loaded['rate_hz']:.1f} | {loaded['median_ms']:.3f} | {loaded['p99_ms']:.3f} | {loaded['max_ms']:.3f} |"
+            )
+            for t in threads:
+                t.join(10)
+            client.close()
+    finally:
+        serve.terminate()
+        serve.wait(10)
+
+
+def main(
+    seconds: float = 10.0,
+    trials: int = 40,
+    controls: int = 10,
+    load: bool = False,
+    environment: str | None = None,
+) -> int:
     print(f"{os.cpu_count()} CPUs, load average at the start {os.getloadavg()[0]:.1f}\n")
     print("| case | rate [Hz] | median [ms] | p99 [ms] | max [ms] |")
     print("|---|---|---|---|---|")
@@ -410,31 +452,9 @@ def main(seconds: float = 10.0, trials: int = 40, controls: int = 10, load: bool
                 f"| {rate} Hz: controller/drive did not come up within 60 s (attempt {attempt + 1}) | | | | |"
             )
     if load:
-        token = "benchtoken123"
-        api, viser, zport = free_port(), free_port(), free_port()
-        serve = spawn_serve(api, viser, zport, token)
-        try:
-            with open_session("peer", [], [f"tcp/127.0.0.1:{zport}"]) as session:
-                client = ControllerClient(session, "cram")
-                if client.wait_status(lambda s: s["drive_connected"] and s["enabled"], 60) is None:
-                    raise SystemExit(f"serve did not start: {client.status}")
-                base = sample_loop(client, seconds)
-                print(
-                    f"| 500 Hz, serve with scene, no clients | {base['rate_hz']:.1f} | {base['median_ms']:.3f} | {base['p99_ms']:.3f} | {base['max_ms']:.3f} |"
-                )
-                stop, threads = start_load(api, viser, token, seconds)
-                time.sleep(3)
-                loaded = sample_loop(client, seconds)
-                stop.set()
-                print(
-                    f"| 500 Hz, 3 browsers + 200 req/s API | {loaded['rate_hz']:.1f} | {loaded['median_ms']:.3f} | {loaded['p99_ms']:.3f} | {loaded['max_ms']:.3f} |"
-                )
-                for t in threads:
-                    t.join(10)
-                client.close()
-        finally:
-            serve.terminate()
-            serve.wait(10)
+        # with --environment: the same load on serve without it, then with it, in this run
+        for env in (None, environment) if environment else (None,):
+            run_load(seconds, env)
     if "latency" not in results:
         raise SystemExit("the 500 Hz controller/drive never came up: no latency trials")
     lat = results["latency"]
@@ -476,5 +496,10 @@ if __name__ == "__main__":
     parser.add_argument(
         "--load", action="store_true", help="also run serve under browser + API load"
     )
+    parser.add_argument(
+        "--environment",
+        metavar="FILE",
+        help="with --load: the load run again with serve --environment FILE, in the same run",
+    )
     a = parser.parse_args()
-    raise SystemExit(main(a.seconds, a.trials, a.controls, a.load))
+    raise SystemExit(main(a.seconds, a.trials, a.controls, a.load, a.environment))
