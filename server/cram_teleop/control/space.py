@@ -31,7 +31,7 @@ from typing import NamedTuple
 import numpy as np
 
 from cram_teleop.core.clearance import Clearance
-from cram_teleop.core.collision import CollisionChecker, PairDistance
+from cram_teleop.core.collision import CollisionChecker, NearPairs
 from cram_teleop.core.damper import (
     Projection,
     clearance_null_step,
@@ -82,12 +82,12 @@ class SpaceGuard:
     def __init__(self, checker: CollisionChecker, q: np.ndarray) -> None:
         self.checker = checker
         self.clearance: Clearance = checker.clearance(q)
-        self._near: tuple[np.ndarray, list[PairDistance]] | None = None  # this tick's pairs
+        self._near: tuple[np.ndarray, NearPairs] | None = None  # this tick's pairs
 
-    def _pairs(self, q: np.ndarray, d_i: float) -> list[PairDistance]:
+    def _pairs(self, q: np.ndarray, d_i: float) -> NearPairs:
         """The pairs within d_i at q with their gradients, computed once per tick."""
         if self._near is None or self._near[0] is not q:
-            self._near = (q, self.checker.distances(q, d_i, gradients=True))
+            self._near = (q, self.checker.near_rows(q, d_i))
         return self._near[1]
 
     def null_step(
@@ -107,11 +107,9 @@ class SpaceGuard:
         if rate == 0.0 or not self.clearance.min_m < d_i:
             return dq
         near = self._pairs(q, d_i)
-        if not near:
+        if not near.distances_m.shape[0]:
             return dq
-        d = np.array([p.distance_m for p in near])
-        G = np.array([p.gradient for p in near])
-        dq0 = clearance_null_step(J, d, G, d_i, d_s, rate, dt)
+        dq0 = clearance_null_step(J, *near, d_i, d_s, rate, dt)
         # shortened as a whole to stay in the box (clipping joints would move the tip)
         lo, hi = box[0] - dq, box[1] - dq
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -175,14 +173,7 @@ class SpaceGuard:
         limited = False
         if self.clearance.min_m < d_i:
             near = self._pairs(q, d_i)
-            rows = damper_rows(
-                np.array([p.distance_m for p in near]),
-                np.array([p.gradient for p in near]).reshape(len(near), q.shape[0]),
-                d_i,
-                d_s,
-                xi,
-                dt,
-            )
+            rows = damper_rows(*near, d_i, d_s, xi, dt)
             scaled = None
             if jog and rows.G.shape[0] and not satisfied(rows, dq):
                 scaled = scale_step(dq, rows, *box)

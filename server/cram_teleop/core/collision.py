@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import coal
 import numpy as np
@@ -45,7 +45,7 @@ from cram_teleop.core.environment import Environment, StartInCollision
 from cram_teleop.core.robot import Robot
 from cram_teleop.errors import InvalidInput, RobotModelError
 
-__all__ = ["Clearance", "CollisionChecker", "PairDistance", *_environment.__all__]
+__all__ = ["Clearance", "CollisionChecker", "NearPairs", "PairDistance", *_environment.__all__]
 """The checker's names, and `core.environment`'s (re-exported: `collision.load_environment`
 and the others still work)."""
 
@@ -88,6 +88,18 @@ class PairDistance:
     p_other_base: np.ndarray
     normal_base: np.ndarray
     gradient: np.ndarray | None = None
+
+
+class NearPairs(NamedTuple):
+    """The pairs within a distance at one configuration, as arrays, nearest first.
+
+    Attributes:
+        distances_m: each pair's signed distance [m], (m,).
+        gradients: d(distance)/dq of each pair, (m, n) [m/m or m/rad].
+    """
+
+    distances_m: np.ndarray
+    gradients: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -254,9 +266,17 @@ class CollisionChecker:
         # configuration and the next tick's damper rows are at the same q.
         self._placed_at: bytes | None = None
         self._jacobians_at: bytes | None = None  # the q of `_data`'s joint Jacobians
-        self._joint_jacobians: dict[int, tuple[np.ndarray, ...]] = {}  # at `_jacobians_at`
         self._joint_of = [o.parentJoint for o in gm.geometryObjects]
-        self._fixed_jacobian = _readonly(np.zeros((3, model.nv)))  # a point of the base
+        # Each shape's joint's support: 1 in the columns of the joints that move it (none
+        # for a fixed shape), so that its points' Jacobians are rows of the world Jacobian.
+        support = np.zeros((gm.ngeoms, model.nv))
+        for g, j in enumerate(self._joint_of):
+            for m in list(model.supports[j])[1:] if j != 0 else []:
+                idx, nv = model.joints[m].idx_v, model.joints[m].nv
+                support[g, idx : idx + nv] = 1.0
+        self._support = _readonly(support)
+        self._pa = self._kernel_args[5]
+        self._pb = self._kernel_args[6]
         self._exact: dict[int, object] = {}
         # The robot's fixed geometry against the environment: checked once.
         if static:
@@ -333,47 +353,69 @@ class CollisionChecker:
             r = self._exact[k] = pin.computeDistance(self.geometry, self._gdata, k)
         return r
 
-    def _pair_distance(self, k: int, gradient: bool, within_m: float = math.inf):
-        """Pair k's distance (shapes placed by `_update`), or None when not below `within_m`
-        (checked before anything else is built: most candidates of the broad phase are)."""
-        r = self._exact_distance(k)
-        d = r.min_distance
-        if not d < within_m:
-            return None
+    def _near(self, q: np.ndarray, within_m: float) -> tuple[list[int], list]:
+        """The pairs nearer than `within_m` at q, nearest first (ties in pair order): their
+        indices and coal results."""
+        self._update(q)
+        ks, results = [], []
+        # the spheres' bound as before; a positive tighter bound leaves out more
+        for k in np.flatnonzero(
+            (self._lower < within_m) & ((self._tight < within_m) | (self._tight <= 0.0))
+        ).tolist():
+            r = self._exact_distance(k)
+            if r.min_distance < within_m:
+                ks.append(k)
+                results.append(r)
+        order = sorted(range(len(ks)), key=lambda i: results[i].min_distance)
+        return [ks[i] for i in order], [results[i] for i in order]
+
+    def _gradients(self, q: np.ndarray, ks: list[int], results: list) -> np.ndarray:
+        """d(distance)/dq of pairs `ks` with coal results `results` at q (placed), (m, n):
+
+            g = n' (J_b(p_b) - J_a(p_a)),    n' J(p) = n' J_v + (p x n)' J_w
+
+        with the nearest points p_a, p_b and the normal n (from a towards b) in the base
+        frame, and J(p) = J_v - [p]x J_w the Jacobian of the point p fixed on a shape's
+        body: (J_v; J_w) Pinocchio's world Jacobian (`data.J`, the velocity of the body
+        point at the base origin) restricted to the joints that move the shape (none for
+        an obstacle). All pairs in one NumPy pass."""
+        if self._jacobians_at != self._placed_at:
+            pin.computeJointJacobians(self._model, self._data, q)
+            self._jacobians_at = self._placed_at
+        if not ks:
+            return np.zeros((0, self._model.nv))
+        geo = np.array(
+            [(r.getNearestPoint1(), r.getNearestPoint2(), r.normal) for r in results], dtype=float
+        )  # (m, 3, 3): p_a, p_b, n
+        J = self._data.J
+        normal = geo[:, 2]
+        # p x n by components (np.cross costs 30 us on these few rows)
+        px, py, pz = geo[:, :2, 0], geo[:, :2, 1], geo[:, :2, 2]
+        nx, ny, nz = normal[:, 0:1], normal[:, 1:2], normal[:, 2:3]
+        arm = np.stack((py * nz - pz * ny, pz * nx - px * nz, px * ny - py * nx), axis=-1)
+        along = (normal @ J[:3])[:, None, :] + arm @ J[3:]  # (m, 2, n): n' J(p_a), n' J(p_b)
+        k = np.array(ks)
+        return self._support[self._pb[k]] * along[:, 1] - self._support[self._pa[k]] * along[:, 0]
+
+    def _pair_distance(self, k: int, r, gradient: np.ndarray | None) -> PairDistance:
+        """Pair k's `PairDistance` from its coal result `r`."""
         p = self._pairs[k]
         p_a = np.array(r.getNearestPoint1(), dtype=float)
         p_b = np.array(r.getNearestPoint2(), dtype=float)
         normal = np.array(r.normal, dtype=float)
-        grad = None
-        if gradient:
-            grad = normal @ (self._point_jacobian(p.b, p_b) - self._point_jacobian(p.a, p_a))
         p_a.setflags(write=False)
         p_b.setflags(write=False)
         normal.setflags(write=False)
         return PairDistance(
-            distance_m=float(d),
+            distance_m=float(r.min_distance),
             link=self._link[p.a],
             other=self._link[p.b],
             kind=p.kind,
             p_link_base=p_a,
             p_other_base=p_b,
             normal_base=normal,
-            gradient=grad,
+            gradient=gradient,
         )
-
-    def _point_jacobian(self, g: int, p_base: np.ndarray) -> np.ndarray:
-        """(3, n) Jacobian of the velocity of the point p_base fixed on shape g's body."""
-        joint = self._joint_of[g]
-        if joint == 0:
-            return self._fixed_jacobian
-        cached = self._joint_jacobians.get(joint)
-        if cached is None:  # once per joint and configuration (`distances` clears them)
-            J = pin.getJointJacobian(self._model, self._data, joint, pin.LOCAL_WORLD_ALIGNED)
-            cached = (J[:3], J[3:], np.array(self._data.oMi[joint].translation))
-            self._joint_jacobians[joint] = cached
-        J_v, J_w, origin = cached
-        r = p_base - origin
-        return J_v - pin.skew(r) @ J_w
 
     def clearance(self, q: np.ndarray) -> Clearance:
         """The minimum distance over all pairs at q, exact (broad phase: bounding spheres).
@@ -425,21 +467,25 @@ class CollisionChecker:
             within_m: the influence distance [m] (inf: every pair).
             gradients: also compute each distance's gradient d(distance)/dq, (n,).
         """
-        self._update(q)
-        if gradients and self._jacobians_at != self._placed_at:
-            pin.computeJointJacobians(self._model, self._data, q)
-            self._jacobians_at = self._placed_at
-            self._joint_jacobians.clear()
-        out = [
-            d
-            # the spheres' bound as before; a positive tighter bound leaves out more
-            for k in np.flatnonzero(
-                (self._lower < within_m) & ((self._tight < within_m) | (self._tight <= 0.0))
-            )
-            if (d := self._pair_distance(int(k), gradients, within_m)) is not None
-        ]
-        out.sort(key=lambda d: d.distance_m)
-        return tuple(out)
+        ks, results = self._near(q, within_m)
+        G = self._gradients(q, ks, results) if gradients else None
+        return tuple(
+            self._pair_distance(k, r, None if G is None else G[i])
+            for i, (k, r) in enumerate(zip(ks, results, strict=True))
+        )
+
+    def near_rows(self, q: np.ndarray, within_m: float) -> NearPairs:
+        """The distances and gradients of every pair nearer than `within_m` at q, nearest
+        first, as arrays (the damper's rows; no `PairDistance` built): the same values as
+        `distances(q, within_m, gradients=True)`.
+
+        Args:
+            q: joint vector (n,) [m or rad]; trusted.
+            within_m: the influence distance [m].
+        """
+        ks, results = self._near(q, within_m)
+        d = np.array([r.min_distance for r in results], dtype=float)
+        return NearPairs(d, self._gradients(q, ks, results))
 
     def distances_unfiltered(self, q: np.ndarray) -> np.ndarray:
         """Every pair's distance through `pin.computeDistances` (no broad phase), (n_pairs,)
