@@ -40,6 +40,7 @@ import pinocchio as pin
 from cram_teleop.core import description
 from cram_teleop.core import environment as _environment
 from cram_teleop.core._broad_phase import lower_bounds as _lower_bounds
+from cram_teleop.core._rows import pair_gradients as _pair_gradients
 from cram_teleop.core.clearance import Clearance
 from cram_teleop.core.environment import Environment, StartInCollision
 from cram_teleop.core.robot import Robot
@@ -378,7 +379,7 @@ class CollisionChecker:
         frame, and J(p) = J_v - [p]x J_w the Jacobian of the point p fixed on a shape's
         body: (J_v; J_w) Pinocchio's world Jacobian (`data.J`, the velocity of the body
         point at the base origin) restricted to the joints that move the shape (none for
-        an obstacle). All pairs in one NumPy pass."""
+        an obstacle). All pairs in one compiled call (`core._rows`)."""
         if self._jacobians_at != self._placed_at:
             pin.computeJointJacobians(self._model, self._data, q)
             self._jacobians_at = self._placed_at
@@ -387,15 +388,9 @@ class CollisionChecker:
         geo = np.array(
             [(r.getNearestPoint1(), r.getNearestPoint2(), r.normal) for r in results], dtype=float
         )  # (m, 3, 3): p_a, p_b, n
-        J = self._data.J
-        normal = geo[:, 2]
-        # p x n by components (np.cross costs 30 us on these few rows)
-        px, py, pz = geo[:, :2, 0], geo[:, :2, 1], geo[:, :2, 2]
-        nx, ny, nz = normal[:, 0:1], normal[:, 1:2], normal[:, 2:3]
-        arm = np.stack((py * nz - pz * ny, pz * nx - px * nz, px * ny - py * nx), axis=-1)
-        along = (normal @ J[:3])[:, None, :] + arm @ J[3:]  # (m, 2, n): n' J(p_a), n' J(p_b)
-        k = np.array(ks)
-        return self._support[self._pb[k]] * along[:, 1] - self._support[self._pa[k]] * along[:, 0]
+        out = np.empty((len(ks), self._model.nv))
+        _pair_gradients(geo, self._data.J, self._support, self._pa, self._pb, np.array(ks), out)
+        return out
 
     def _pair_distance(self, k: int, r, gradient: np.ndarray | None) -> PairDistance:
         """Pair k's `PairDistance` from its coal result `r`."""
