@@ -35,11 +35,11 @@ WORKDIR /opt/cram-teleop
 COPY . .
 # A regular (not editable) install into the image's Python; the sources are then removed,
 # the robot description and web assets live on inside the installed package.
-# The IK kernels are compiled here, once, into NUMBA_CACHE_DIR (owned by the runtime user:
+# The IK and collision kernels are compiled here, once, into NUMBA_CACHE_DIR (owned by the runtime user:
 # numba uses a cache directory only where it may write), so containers start without a compile.
 RUN pip install . \
     && cd / && rm -rf /opt/cram-teleop \
-    && python -c "import cram_teleop.core._kernels" \
+    && python -c "import cram_teleop.core._kernels, cram_teleop.core._broad_phase, cram_teleop.core._rows" \
     && chown -R cram:cram /opt/numba-cache \
     && cram-teleop --help >/dev/null
 

@@ -218,6 +218,23 @@ def test_dockerfile_builds_the_app_as_a_non_root_user():
         assert src.split()[0] == ".", "the context is filtered by .dockerignore, not by COPY"
 
 
+def compiled_modules() -> list[str]:
+    """The core modules with numba kernels cached on disk (`@njit(..., cache=True)`)."""
+    core = REPO / "server" / "cram_teleop" / "core"
+    sources = {p.stem: p.read_text(encoding="utf-8") for p in core.glob("*.py")}
+    return sorted(
+        name for name, text in sources.items() if "@njit(" in text and "cache=True" in text
+    )
+
+
+def test_make_compiles_every_cached_kernel_module_before_the_tests():
+    recipe = (REPO / "Makefile").read_text(encoding="utf-8")
+    kernels = recipe[recipe.index("$(KERNELS):") :].split("\n\n")[0]
+    assert compiled_modules(), "no compiled module found: the search is wrong"
+    for module in compiled_modules():
+        assert f"cram_teleop.core.{module}" in kernels, module
+
+
 def test_dockerfile_compiles_the_kernels_into_a_cache_the_runtime_user_owns():
     df = Dockerfile.read()
     env = " ".join(df.all("ENV"))
@@ -225,7 +242,8 @@ def test_dockerfile_compiles_the_kernels_into_a_cache_the_runtime_user_owns():
     assert match, "numba needs a writable cache directory in the image"
     cache = match.group(1)
     run = " ".join(df.all("RUN"))
-    assert "import cram_teleop.core._kernels" in run  # compiled at build time
+    for module in compiled_modules():  # compiled at build time, every one of them
+        assert f"cram_teleop.core.{module}" in run, module
     user = df.last("USER").split(":")[0]
     assert re.search(rf"chown -R {user}(:\S+)? {re.escape(cache)}", run)
 
