@@ -8,7 +8,9 @@ of a jog is read through `GET /api/v1/state` with the test's own client.
 
 from __future__ import annotations
 
+import contextlib
 import re
+import threading
 import time
 
 import numpy as np
@@ -112,6 +114,51 @@ KEY_TIMES_JS = """() => {
 }"""
 
 
+class HoldLog:
+    """The controller's statuses during a hold, read from the server's stream in a thread: a
+    failed hold then says what the arm did (activity, conditions, speed), not only how far it
+    went. It asserts nothing itself."""
+
+    def __init__(self, server) -> None:
+        self.rows: list[tuple[float, str, tuple, float]] = []
+        self._stop = threading.Event()
+        self._client = server.client
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        with contextlib.suppress(Exception), self._client.open_stream(50.0) as stream:
+            last_p = None
+            for st in stream:
+                p = np.array(st["ee"]["position"])
+                v = 0.0 if last_p is None else float(np.linalg.norm(p - last_p[1]))
+                dt = 0.0 if last_p is None else st["time"] - last_p[0]
+                last_p = (st["time"], p)
+                speed = v / dt if dt > 0 else 0.0
+                self.rows.append((st["time"], st["activity"], tuple(st["conditions"]), speed))
+                if self._stop.is_set():
+                    return
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+    def summary(self) -> str:
+        if not self.rows:
+            return "no status streamed"
+        jog = [r for r in self.rows if r[1] == "JOGGING"]
+        conds = sorted({c for r in self.rows for c in r[2]})
+        gaps = np.diff([r[0] for r in self.rows]) if len(self.rows) > 1 else np.zeros(1)
+        speeds = [r[3] for r in jog[1:]]
+        return (
+            f"{len(self.rows)} statuses, {len(jog)} JOGGING over "
+            f"{(jog[-1][0] - jog[0][0]) if jog else 0.0:.2f} s of controller time, "
+            f"conditions {conds}, activities {sorted({r[1] for r in self.rows})}, "
+            f"largest status gap {gaps.max():.3f} s, median tip speed while jogging "
+            f"{1e3 * float(np.median(speeds)) if speeds else 0.0:.1f} mm/s"
+        )
+
+
 def test_holding_a_key_for_3_s_moves_150_mm_with_the_scene_rendering(page, scene_server):
     """The hold and the release are timed where the operator's keys arrive: at the page.
 
@@ -126,6 +173,7 @@ def test_holding_a_key_for_3_s_moves_150_mm_with_the_scene_rendering(page, scene
     wait_still(client)
     p0 = ee_position(client)
     page.evaluate(KEY_TIMES_JS)
+    seen = HoldLog(scene_server)  # what the controller did during the hold, for the message
     page.keyboard.down("s")  # -x while held
     down_s = page.evaluate("() => window.__keyTimes.down") / 1e3
     time.sleep(max(0.0, down_s + HOLD_S - time.time()))
@@ -138,13 +186,16 @@ def test_holding_a_key_for_3_s_moves_150_mm_with_the_scene_rendering(page, scene
     time.sleep(0.15)
     q_b = q_command(client)
     p1 = ee_position(client)
-    assert np.abs(q_b - q_a).max() < 1e-6, f"still moving: {np.abs(q_b - q_a).max():.2e}"
+    seen.close()
+    assert np.abs(q_b - q_a).max() < 1e-6, (
+        f"still moving: {np.abs(q_b - q_a).max():.2e}; {seen.summary()}"
+    )
     expected = JOG_SPEED_M_S * (t1 - t0)
     moved = p0[0] - p1[0]
     halted = page.text_content("#message")
     assert abs(moved - expected) <= DISTANCE_TOLERANCE * expected, (
         f"moved {moved * 1e3:.1f} mm in {t1 - t0:.2f} s, expected {expected * 1e3:.1f} mm "
-        f"+- 10 %; page says {halted!r}"
+        f"+- 10 %; page says {halted!r}; {seen.summary()}"
     )
     assert np.abs(p1[1:] - p0[1:]).max() < 0.1 * expected  # along x only
 
