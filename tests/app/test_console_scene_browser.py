@@ -121,6 +121,7 @@ class HoldLog:
 
     def __init__(self, server) -> None:
         self.rows: list[tuple[float, str, tuple, float]] = []
+        self.loop: dict = {}  # the controller's loop statistics at the last status
         self._stop = threading.Event()
         self._client = server.client
         self._thread = threading.Thread(target=self._read, daemon=True)
@@ -136,6 +137,7 @@ class HoldLog:
                 last_p = (st["time"], p)
                 speed = v / dt if dt > 0 else 0.0
                 self.rows.append((st["time"], st["activity"], tuple(st["conditions"]), speed))
+                self.loop = st.get("loop") or {}
                 if self._stop.is_set():
                     return
 
@@ -155,7 +157,7 @@ class HoldLog:
             f"{(jog[-1][0] - jog[0][0]) if jog else 0.0:.2f} s of controller time, "
             f"conditions {conds}, activities {sorted({r[1] for r in self.rows})}, "
             f"largest status gap {gaps.max():.3f} s, median tip speed while jogging "
-            f"{1e3 * float(np.median(speeds)) if speeds else 0.0:.1f} mm/s"
+            f"{1e3 * float(np.median(speeds)) if speeds else 0.0:.1f} mm/s, loop {self.loop}"
         )
 
 
