@@ -5,6 +5,7 @@ free configurations, near the bay's walls and in collision."""
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from cram_teleop.core import collision
@@ -84,3 +85,59 @@ def test_clearance_through_a_deep_penetration_is_the_unfiltered_minimum():
     assert c.min_m == every.min()  # the same coal call on the same placements
     near = checker.distances(q, 0.05)
     assert len(near) == np.count_nonzero(every < 0.05)
+
+
+def _bay_configurations(robot, n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    qs = robot.random_q(rng, n)
+    qs[:, 0] = rng.uniform(0.6, 1.3, size=len(qs))  # the carriage under the port: near walls
+    return qs
+
+
+def test_the_candidate_list_is_the_pairs_below_the_cutoff_in_bound_order():
+    robot = load_robot()
+    checker = CollisionChecker(robot, collision.load_environment(BAY_URDF))
+    listed_any = 0
+    for q in _bay_configurations(robot, 60, 7):
+        checker._update(q)
+        lower, tight, cutoff = checker._lower, checker._tight, checker._cutoff_m
+        # the definition, on the kernel's own bounds: below the cutoff or not positive,
+        # by the spheres' bound with ties in pair order (a stable sort)
+        want = np.flatnonzero((tight < cutoff) | (tight <= 0.0))
+        want = want[np.argsort(lower[want], kind="stable")]
+        got = checker._candidates[: checker._n_candidates]
+        np.testing.assert_array_equal(got, want)
+        assert checker._k_min == int(np.argmin(tight))
+        assert np.all(tight >= lower)  # the tight bound is never below the spheres'
+        listed_any += len(got) > 0
+    assert listed_any > 30
+
+
+def test_the_listed_candidates_give_the_same_results_as_the_whole_arrays():
+    # the same checker twice: one with the default cutoff (the searches read the listed
+    # pairs), one whose cutoff is below every distance (they take the whole arrays; its
+    # `distances` does not raise it, as the damper's `near_rows` does)
+    robot = load_robot()
+    env = collision.load_environment(BAY_URDF)
+    listed, whole = CollisionChecker(robot, env), CollisionChecker(robot, env)
+    whole._cutoff_m = -1.0
+    fast_paths = 0
+    for q in _bay_configurations(robot, 80, 11):
+        # coal's GJK and EPA start from a pair's previous result (a warm start): fresh
+        # workspaces, so that both paths compute each pair from the same start
+        for checker in (listed, whole):
+            checker._gdata = pin.GeometryData(checker.geometry)
+            checker._placed_at = None
+        a, b = listed.clearance(q), whole.clearance(q)
+        assert (a.min_m, a.pair) == (b.min_m, b.pair)
+        np.testing.assert_array_equal(a.points_base, b.points_base)
+        for within in (0.02, 0.05):
+            rows = listed.near_rows(q, within)
+            ref = whole.distances(q, within, gradients=True)
+            np.testing.assert_array_equal(rows.distances_m, [d.distance_m for d in ref])
+            np.testing.assert_array_equal(
+                rows.gradients.reshape(-1), [g for d in ref for g in d.gradient]
+            )
+        fast_paths += a.min_m < listed._cutoff_m
+    assert whole._cutoff_m == -1.0
+    assert fast_paths > 30  # most of the sample took the listed path

@@ -61,7 +61,7 @@ def _segment_distance(p1, q1, p2, q2):
 
 
 @njit(
-    (
+    nt.UniTuple(nt.int64, 2)(
         _F1,
         _F3,
         _F2,
@@ -80,8 +80,10 @@ def _segment_distance(p1, q1, p2, q2):
         _F3,
         _F1,
         nt.float64,
+        nt.float64,
         nt.Array(nt.float64, 1, "A"),
         nt.Array(nt.float64, 1, "A"),
+        nt.Array(nt.int64, 1, "A"),
     ),
     cache=True,
     nogil=True,
@@ -105,8 +107,10 @@ def lower_bounds(
     seg_local,
     seg_r,
     margin,
+    cutoff,
     out,
     tight,
+    candidates,
 ):
     """Two lower bounds of each pair's distance [m]: into `out`, the spheres' |c_a - c_b| -
     r_a - r_b; into `tight`, the same or, for a pair with a fixed shape (an obstacle or
@@ -125,15 +129,24 @@ def lower_bounds(
     + 1, Pinocchio's numbering). Box j: rotation `box_R[j]` (its axes in the base frame),
     centre `box_c[j]` and half extents `box_h[j]` [m]. Both are lower bounds because each
     shape lies inside its bounding sphere and box.
+
+    A pair whose spheres' bound is at or beyond `cutoff` [m] keeps it as its tight bound
+    (a lower bound still; its tighter ones are not computed). Into `candidates`: the pairs
+    whose tight bound is below `cutoff` or not positive, in increasing order of the
+    spheres' bound `out` (ties in pair order), so that the checker's searches need not
+    mask and sort every pair.
+
+    Returns:
+        (the number of candidates, the pair of least tight bound: the first one on ties).
     """
     n = q.shape[0]
     R = np.zeros((n + 1, 3, 3))
     p = np.zeros((n + 1, 3))
+    Rm = np.empty((3, 3))
     for r in range(3):
         R[0, r, r] = 1.0
     for i in range(n):
         M = placements[i]
-        Rm = np.empty((3, 3))
         for r in range(3):
             for c in range(3):
                 Rm[r, c] = R[i, r, 0] * M[0, c] + R[i, r, 1] * M[1, c] + R[i, r, 2] * M[2, c]
@@ -144,20 +157,18 @@ def lower_bounds(
         if revolute[i]:
             s, c = math.sin(q[i]), math.cos(q[i])
             v = 1.0 - c
-            Rj = np.array(
-                [
-                    [c + v * ax * ax, v * ax * ay - s * az, v * ax * az + s * ay],
-                    [v * ax * ay + s * az, c + v * ay * ay, v * ay * az - s * ax],
-                    [v * ax * az - s * ay, v * ay * az + s * ax, c + v * az * az],
-                ]
-            )
+            j00, j01, j02 = c + v * ax * ax, v * ax * ay - s * az, v * ax * az + s * ay
+            j10, j11, j12 = v * ax * ay + s * az, c + v * ay * ay, v * ay * az - s * ax
+            j20, j21, j22 = v * ax * az - s * ay, v * ay * az + s * ax, c + v * az * az
+            for r in range(3):
+                m0, m1, m2 = Rm[r, 0], Rm[r, 1], Rm[r, 2]
+                R[i + 1, r, 0] = m0 * j00 + m1 * j10 + m2 * j20
+                R[i + 1, r, 1] = m0 * j01 + m1 * j11 + m2 * j21
+                R[i + 1, r, 2] = m0 * j02 + m1 * j12 + m2 * j22
+        else:
             for r in range(3):
                 for c2 in range(3):
-                    R[i + 1, r, c2] = (
-                        Rm[r, 0] * Rj[0, c2] + Rm[r, 1] * Rj[1, c2] + Rm[r, 2] * Rj[2, c2]
-                    )
-        else:
-            R[i + 1] = Rm
+                    R[i + 1, r, c2] = Rm[r, c2]
             for r in range(3):
                 p[i + 1, r] += (Rm[r, 0] * ax + Rm[r, 1] * ay + Rm[r, 2] * az) * q[i]
     m = shape_joint.shape[0]
@@ -181,6 +192,8 @@ def lower_bounds(
         dz = centres[a, 2] - centres[b, 2]
         out[k] = math.sqrt(dx * dx + dy * dy + dz * dz) - r_sum[k]
         tight[k] = out[k]
+        if out[k] >= cutoff:
+            continue  # not a candidate whatever its tighter bound
         j = box_of_pair[k]
         if j >= 0:
             # the centre in the box's frame, then its signed distance to the box (inside:
@@ -220,3 +233,19 @@ def lower_bounds(
             bound -= seg_r[a] + seg_r[b] + margin
             if bound > tight[k]:
                 tight[k] = bound
+    # the candidates, by insertion (stable: a pair goes after those of equal bound), and
+    # the least tight bound
+    n_cand, k_min = 0, -1
+    t_min = math.inf
+    for k in range(pa.shape[0]):
+        t = tight[k]
+        if t < t_min:
+            t_min, k_min = t, k
+        if t < cutoff or t <= 0.0:
+            i = n_cand
+            while i > 0 and out[candidates[i - 1]] > out[k]:
+                candidates[i] = candidates[i - 1]
+                i -= 1
+            candidates[i] = k
+            n_cand += 1
+    return n_cand, k_min

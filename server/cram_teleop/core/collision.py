@@ -62,6 +62,11 @@ _INVARIANT_M = 1e-6  # [m]: a pair whose distance moves less than this is invari
 _BOUND_MARGIN_M = 1e-4
 """[m] taken off the box and capsule bounds: 100 times coal's GJK tolerance (1e-6 m), so
 that a pair whose computed distance is below a threshold is never left out by them."""
+_CANDIDATE_M = 0.1
+"""[m] the least cutoff of the broad phase's candidate list (`_broad_phase.lower_bounds`):
+the searches below it read the few pairs listed instead of masking and sorting all; a
+search beyond it (a clearance above it, `distances` with a larger `within_m`) takes the
+whole arrays, with the same results."""
 
 # --- the checker ------------------------------------------------------------------------
 
@@ -262,6 +267,10 @@ class CollisionChecker:
         )
         self._lower = np.empty(len(pairs))
         self._tight = np.empty(len(pairs))
+        self._candidates = np.empty(len(pairs), dtype=np.int64)
+        self._n_candidates, self._k_min = 0, -1
+        self._cutoff_m = _CANDIDATE_M  # raised to the largest `within_m` of `near_rows`
+        self._listed_m = math.nan  # the cutoff of the candidates listed at `_placed_at`
         # The placements of `_update`'s last q (its bytes; None: unknown) and the exact
         # results computed at them, per pair: the guard's clearance of a tick's new
         # configuration and the next tick's damper rows are at the same q.
@@ -343,9 +352,18 @@ class CollisionChecker:
             self._placed_at = self._jacobians_at = None  # until both are done
             self._exact.clear()
             pin.updateGeometryPlacements(self._model, self._data, self.geometry, self._gdata, q)
-            _lower_bounds(q, *self._kernel_args, self._lower, self._tight)
+            self._bounds(q)
             self._placed_at = key
+        elif self._listed_m != self._cutoff_m:  # the cutoff was raised: listed anew
+            self._bounds(q)
         return self._lower
+
+    def _bounds(self, q: np.ndarray) -> None:
+        """The broad phase's bounds and candidate list at q (placed)."""
+        self._n_candidates, self._k_min = _lower_bounds(
+            q, *self._kernel_args, self._cutoff_m, self._lower, self._tight, self._candidates
+        )
+        self._listed_m = self._cutoff_m
 
     def _exact_distance(self, k: int):
         """Pair k's coal distance result at the placements of `_update`, computed once."""
@@ -358,17 +376,23 @@ class CollisionChecker:
         """The pairs nearer than `within_m` at q, nearest first (ties in pair order): their
         indices and coal results."""
         self._update(q)
-        ks, results = [], []
-        # the spheres' bound as before; a positive tighter bound leaves out more
-        for k in np.flatnonzero(
-            (self._lower < within_m) & ((self._tight < within_m) | (self._tight <= 0.0))
-        ).tolist():
+        tight = self._tight
+        if within_m <= self._cutoff_m:
+            # every pair that can be within: the listed ones (tight < cutoff, or <= 0)
+            listed = self._candidates[: self._n_candidates]
+            pairs = zip(listed.tolist(), tight[listed].tolist(), strict=True)
+            maybe = [k for k, t in pairs if t < within_m or t <= 0.0]
+        else:  # the spheres' bound as before; a positive tighter bound leaves out more
+            maybe = np.flatnonzero(
+                (self._lower < within_m) & ((tight < within_m) | (tight <= 0.0))
+            ).tolist()
+        near = []
+        for k in maybe:
             r = self._exact_distance(k)
             if r.min_distance < within_m:
-                ks.append(k)
-                results.append(r)
-        order = sorted(range(len(ks)), key=lambda i: results[i].min_distance)
-        return [ks[i] for i in order], [results[i] for i in order]
+                near.append((r.min_distance, k, r))
+        near.sort(key=lambda e: e[:2])
+        return [e[1] for e in near], [e[2] for e in near]
 
     def _gradients(self, q: np.ndarray, ks: list[int], results: list) -> np.ndarray:
         """d(distance)/dq of pairs `ks` with coal results `results` at q (placed), (m, n):
@@ -431,14 +455,17 @@ class CollisionChecker:
         # what a bounding shape allows (a cylinder through a sphere: 82 mm where the
         # bounding spheres allow 72 mm).
         tights = self._tight
-        upper = self._exact_distance(int(np.argmin(tights))).min_distance
-        # (only the few pairs left are sorted, ties by index: sorting all of them cost more
-        # than the rest of the search)
-        kept = np.flatnonzero((tights <= upper) | (tights <= 0.0))
-        order = kept[np.argsort(lower[kept], kind="stable")]
+        upper = self._exact_distance(self._k_min).min_distance
+        if upper < self._cutoff_m:  # the pairs kept are among the listed ones, in order
+            order = self._candidates[: self._n_candidates]
+        else:  # (only the few pairs kept are sorted, ties by index)
+            order = np.flatnonzero((tights <= upper) | (tights <= 0.0))
+            order = order[np.argsort(lower[order], kind="stable")]
         for k, bound, tight in zip(
             order.tolist(), lower[order].tolist(), tights[order].tolist(), strict=True
         ):
+            if tight > upper and tight > 0.0:
+                continue  # not kept: its distance exceeds `upper`
             if bound >= best:
                 break
             if tight >= best and tight > 0.0:
@@ -478,6 +505,8 @@ class CollisionChecker:
             q: joint vector (n,) [m or rad]; trusted.
             within_m: the influence distance [m].
         """
+        if within_m > self._cutoff_m and math.isfinite(within_m):
+            self._cutoff_m = within_m  # the damper's d_i: its pairs are listed from now on
         ks, results = self._near(q, within_m)
         d = np.array([r.min_distance for r in results], dtype=float)
         return NearPairs(d, self._gradients(q, ks, results))

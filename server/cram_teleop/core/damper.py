@@ -35,7 +35,8 @@ active-set method of Goldfarb and Idnani (1983), which with an identity Hessian 
 least-squares projections on the active normals, starts from the unconstrained minimum (here
 infeasible by construction) and adds the most violated row per iteration; it ends in a finite
 number of iterations, or proves (2) infeasible. No extra dependency; see docs/space.md for
-why not a general QP solver.
+why not a general QP solver. It is compiled (numba, `core._active_set`): one call per
+binding tick instead of NumPy calls per iteration.
 
 `scale_step` is the jogs' alternative to (2): the step shortened along its own direction,
 s dq with the largest s in [0, 1] that meets (1) and the box. A jog pressed into a wall then
@@ -55,6 +56,9 @@ from typing import NamedTuple
 
 import numpy as np
 
+from cram_teleop.core._active_set import FEASIBILITY_TOL
+from cram_teleop.core._active_set import project as _project
+
 __all__ = [
     "DamperRows",
     "Projection",
@@ -64,10 +68,6 @@ __all__ = [
     "satisfied",
     "scale_step",
 ]
-
-FEASIBILITY_TOL = 1e-12
-"""A row counts as satisfied within this [m or rad per tick: the rows' own units]."""
-_MAX_ITERATIONS_PER_ROW = 4
 
 
 class DamperRows(NamedTuple):
@@ -148,62 +148,12 @@ def project_step(
     """
     if rows.G.shape[0] == 0 or satisfied(rows, dq):
         return Projection(dq, False, True)
-    n = dq.shape[0]
-    # (2) in w = L' x, H = L L': rows (C L^-T) w >= c (box rows first, then the damper).
-    H = np.diag(1.0 / scale**2)
-    if task is not None:
-        H += task.T @ task
-    L = np.linalg.cholesky(H)
-    C = np.vstack([np.eye(n), -np.eye(n), rows.G])
-    c = np.concatenate([lo, -hi, rows.b])
-    w = _dual_active_set(L.T @ dq, np.linalg.solve(L, C.T).T, c)
-    if w is None:
+    # (2) in w = L' x, H = L L', solved in one compiled call (`core._active_set`)
+    out = np.empty(dq.shape[0])
+    A = np.zeros((0, dq.shape[0])) if task is None else task
+    if not _project(dq, rows.G, rows.b, lo, hi, scale, A, out):
         return Projection(dq, False, False)
-    return Projection(np.linalg.solve(L.T, w), True, True)
-
-
-def _dual_active_set(y0: np.ndarray, C: np.ndarray, c: np.ndarray) -> np.ndarray | None:
-    """argmin 1/2 |y - y0|^2 s.t. C y >= c (Goldfarb and Idnani 1983, Hessian I), or None
-    when infeasible (or, never seen, when the iterations run out)."""
-    y = y0.copy()
-    active: list[int] = []
-    u = np.zeros(0)  # multipliers of the active rows
-    for _ in range(_MAX_ITERATIONS_PER_ROW * C.shape[0]):
-        slack = C @ y - c
-        p = int(np.argmin(slack))
-        if slack[p] >= -FEASIBILITY_TOL:
-            return y
-        u_p = 0.0
-        while True:  # step 2: make row p active, dropping rows whose multiplier would go < 0
-            n_p = C[p]
-            if active:
-                N = C[active].T  # (n, q) active normals
-                r = np.linalg.lstsq(N, n_p, rcond=None)[0]
-                z = n_p - N @ r  # primal direction: n_p projected off the active normals
-            else:
-                r = np.zeros(0)
-                z = n_p
-            zn = float(z @ n_p)
-            s_p = float(n_p @ y - c[p])
-            t2 = -s_p / zn if zn > 1e-14 else np.inf  # full step: row p becomes tight
-            t1, drop = np.inf, -1  # partial step: an active multiplier reaches zero
-            for j, rj in enumerate(r):
-                if rj > 1e-14 and u[j] / rj < t1:
-                    t1, drop = u[j] / rj, j
-            t = min(t1, t2)
-            if not np.isfinite(t):
-                return None  # row p cannot be met with the active rows: (2) is infeasible
-            if np.isfinite(t2):
-                y = y + t * z
-            u = u - t * r
-            u_p += t
-            if t2 <= t1:
-                active.append(p)
-                u = np.append(u, u_p)
-                break
-            del active[drop]
-            u = np.delete(u, drop)
-    return None
+    return Projection(out, True, True)
 
 
 def scale_step(dq: np.ndarray, rows: DamperRows, lo: np.ndarray, hi: np.ndarray) -> float | None:
