@@ -12,7 +12,10 @@ With an environment loaded, the controller hands each tick's step to `SpaceGuard
    projected step that is faster at the end effector than the speed limits is scaled down,
    which keeps the damper rows (they allow dq = 0 while every pair is at least d_s apart).
    Where no pair is within d_i, or the step already meets the rows, the step is the same
-   array: the paper's step, bit for bit.
+   array: the paper's step, bit for bit. That the step meets them is first shown, where it
+   can be, without the rows' gradients: each near pair's distance can change, to first
+   order, by at most its points' motion under the step (lever arms, `core._reach`), and
+   where that is within what its row allows, the row is met whatever its gradient.
 2. **Guard**: the clearance of the resulting configuration is computed exactly; a command
    that would bring it below the security distance d_s is not published: the command holds
    the previous configuration (COLLISION_STOP). The one exception is a configuration that
@@ -35,7 +38,9 @@ from cram_teleop.core.collision import CollisionChecker, NearPairs
 from cram_teleop.core.damper import (
     Projection,
     clearance_null_step,
+    damper_bounds,
     damper_rows,
+    met_by_reach,
     project_step,
     satisfied,
     scale_step,
@@ -171,7 +176,7 @@ class SpaceGuard:
         """
         d_i, d_s, xi = distances
         limited = False
-        if self.clearance.min_m < d_i:
+        if self.clearance.min_m < d_i and not self._met(q, dq, dt, distances):
             near = self._pairs(q, d_i)
             rows = damper_rows(*near, d_i, d_s, xi, dt)
             scaled = None
@@ -195,6 +200,17 @@ class SpaceGuard:
             return SpaceStep(q.copy(), np.zeros_like(q), limited, True)
         self.clearance = c
         return SpaceStep(q_next, dq, limited, False)
+
+    def _met(self, q: np.ndarray, dq: np.ndarray, dt: float, distances) -> bool:
+        """Whether `dq` meets every damper row, shown without the rows' gradients: the
+        step's first-order motion of each near pair's points (`near_reach`) is within what
+        its row allows (`core.damper.met_by_reach`). Then the rows would be met and the
+        step kept as it is; False: not shown (the rows are built and tested)."""
+        d_i, d_s, xi = distances
+        near = self.checker.near_reach(q, dq, d_i)
+        if near is None:
+            return False
+        return met_by_reach(damper_bounds(near[0], d_i, d_s, xi, dt), near[1])
 
     def _project(self, robot, limits, q, dq, dt, box, J, speeds, rows) -> np.ndarray | None:
         """The nearest step to `dq` meeting the rows (problem (2) of `core.damper`), within

@@ -40,6 +40,7 @@ import pinocchio as pin
 from cram_teleop.core import description
 from cram_teleop.core import environment as _environment
 from cram_teleop.core._broad_phase import lower_bounds as _lower_bounds
+from cram_teleop.core._reach import joint_levers
 from cram_teleop.core._rows import pair_gradients as _pair_gradients
 from cram_teleop.core.clearance import Clearance
 from cram_teleop.core.environment import Environment, StartInCollision
@@ -285,6 +286,7 @@ class CollisionChecker:
                 idx, nv = model.joints[m].idx_v, model.joints[m].nv
                 support[g, idx : idx + nv] = 1.0
         self._support = _readonly(support)
+        self._lever = joint_levers(model, joint, np.array(centres), np.array(radii))
         self._pa = self._kernel_args[5]
         self._pb = self._kernel_args[6]
         self._exact: dict[int, object] = {}
@@ -505,11 +507,34 @@ class CollisionChecker:
             q: joint vector (n,) [m or rad]; trusted.
             within_m: the influence distance [m].
         """
-        if within_m > self._cutoff_m and math.isfinite(within_m):
-            self._cutoff_m = within_m  # the damper's d_i: its pairs are listed from now on
-        ks, results = self._near(q, within_m)
+        ks, results = self._near_listed(q, within_m)
         d = np.array([r.min_distance for r in results], dtype=float)
         return NearPairs(d, self._gradients(q, ks, results))
+
+    def near_reach(
+        self, q: np.ndarray, dq: np.ndarray, within_m: float
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The distances of the pairs nearer than `within_m` at q, as `near_rows`, and for
+        each a bound of |(dd/dq) . dq| [m] without its gradient: the first-order motion of
+        its two shapes' points under the step `dq`, sum_j |dq_j| lever_j (`core._reach`).
+
+        Returns:
+            (distances (m,), bounds (m,)), or None when the robot's levers are not bounded.
+        """
+        if self._lever is None:
+            return None
+        ks, results = self._near_listed(q, within_m)
+        d = np.array([r.min_distance for r in results], dtype=float)
+        moved = self._lever @ np.abs(dq)
+        k = np.array(ks, dtype=np.int64)
+        return d, moved[self._pa[k]] + moved[self._pb[k]]
+
+    def _near_listed(self, q: np.ndarray, within_m: float) -> tuple[list[int], list]:
+        """`_near`, the cutoff of the candidate list raised to `within_m` first: the
+        damper's d_i, whose pairs are then listed on every placement."""
+        if within_m > self._cutoff_m and math.isfinite(within_m):
+            self._cutoff_m = within_m
+        return self._near(q, within_m)
 
     def distances_unfiltered(self, q: np.ndarray) -> np.ndarray:
         """Every pair's distance through `pin.computeDistances` (no broad phase), (n_pairs,)

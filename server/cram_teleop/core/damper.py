@@ -63,7 +63,9 @@ __all__ = [
     "DamperRows",
     "Projection",
     "clearance_null_step",
+    "damper_bounds",
     "damper_rows",
+    "met_by_reach",
     "project_step",
     "satisfied",
     "scale_step",
@@ -114,9 +116,31 @@ def damper_rows(
         gain_m_per_s: xi [m/s].
         dt: the tick period [s].
     """
-    d = np.asarray(distances_m, dtype=float)
-    b = -gain_m_per_s * dt * (d - security_m) / (influence_m - security_m)
+    b = damper_bounds(distances_m, influence_m, security_m, gain_m_per_s, dt)
     return DamperRows(np.asarray(gradients, dtype=float), b)
+
+
+def damper_bounds(
+    distances_m: np.ndarray, influence_m: float, security_m: float, gain_m_per_s: float, dt: float
+) -> np.ndarray:
+    """The right sides b (m,) [m] of the rows (1), for the pairs at `distances_m` (m,);
+    the other arguments as `damper_rows`'."""
+    d = np.asarray(distances_m, dtype=float)
+    return -gain_m_per_s * dt * (d - security_m) / (influence_m - security_m)
+
+
+REACH_ROUNDING = 1e-9
+"""Relative margin of `met_by_reach` over the rounding of a computed row g . dq (about
+1e-13 of its bound: sums of a dozen products of unit normals and lever arms of metres)."""
+
+
+def met_by_reach(b: np.ndarray, reach_m: np.ndarray) -> bool:
+    """Whether every row g_k . dq >= b_k (1) holds for any gradients with |g_k . dq| <=
+    `reach_m[k]` (a bound of the step's first-order motion of pair k's points,
+    `CollisionChecker.near_reach`): reach_k <= -b_k, so that `satisfied` holds for the
+    rows themselves and the step is kept as it is, without computing the gradients. Never
+    true for a pair below d_s that the step moves (b_k > 0)."""
+    return bool((reach_m * (1.0 + REACH_ROUNDING) <= -b).all())
 
 
 def satisfied(rows: DamperRows, dq: np.ndarray, tol_m: float = 0.0) -> bool:
