@@ -78,7 +78,13 @@ def test_each_pairs_reach_bounds_its_rows_rate(robot, checker):
             dq = rng.normal(size=q.shape) * scale
             rows = checker.near_rows(q, D_I)
             d, reach = checker.near_reach(q, dq, D_I)
-            np.testing.assert_array_equal(d, rows.distances_m)  # the same pairs, in order
+            # the same pairs: near_reach's in the broad phase's order (its candidates), the
+            # rows' nearest first, ties in pair order
+            listed = checker._candidates[: checker._n_candidates].tolist()
+            ks = [k for k in listed if checker._exact_m[k] < D_I]
+            order = sorted(range(len(ks)), key=lambda i: (d[i], ks[i]))
+            np.testing.assert_array_equal(d[order], rows.distances_m)
+            reach = reach[order]
             rate = rows.gradients @ dq
             # the row's rate is n'(J_b(p_b) - J_a(p_a)) dq: at most the two points' speeds
             assert np.all(np.abs(rate) <= reach), (rate, reach)

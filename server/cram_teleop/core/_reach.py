@@ -11,7 +11,8 @@ prismatic joint between k and j,
 (t_i: joint i's placement translation in its parent's frame; the triangle inequality along
 the chain), whatever the configuration. Then, for a step dq, |J(p) dq| <= sum_k |dq_k|
 lever[g, k] for every point p of shape g: the first-order motion of any of its points.
-Used by `core.collision.CollisionChecker.near_reach`.
+Used by `core.collision.CollisionChecker.near_reach`, with `pair_reach` (compiled: the near
+pairs and their bounds in one call).
 
 Units: metres (lever of a revolute joint, [m/rad]) or 1 (prismatic, [m/m]).
 """
@@ -20,8 +21,10 @@ from __future__ import annotations
 
 import numpy as np
 import pinocchio as pin
+from numba import njit
+from numba import types as nt
 
-__all__ = ["LEVER_SLACK_M", "joint_levers"]
+__all__ = ["LEVER_SLACK_M", "joint_levers", "pair_reach"]
 
 LEVER_SLACK_M = 1e-3
 """[m] added to each revolute lever: coal's nearest points lie on the shapes within its
@@ -71,3 +74,63 @@ def joint_levers(
             reach += float(np.linalg.norm(centre_local[g])) + float(radius[g]) + LEVER_SLACK_M
             levers[g, joint.idx_v] = axis * reach
     return levers
+
+
+_F1 = nt.Array(nt.float64, 1, "A", readonly=True)
+_F2 = nt.Array(nt.float64, 2, "A", readonly=True)
+_I1 = nt.Array(nt.int64, 1, "A", readonly=True)
+_W1 = nt.Array(nt.float64, 1, "A")
+
+
+@njit(
+    nt.int64(
+        _I1,
+        nt.int64,
+        _F1,
+        _F1,
+        _F2,
+        _I1,
+        _I1,
+        _F1,
+        nt.float64,
+        _W1,
+        _W1,
+        nt.Array(nt.int64, 1, "A"),
+    ),
+    cache=True,
+    nogil=True,
+)
+def pair_reach(listed, n_listed, tight, exact, levers, pa, pb, dq, within_m, d, reach, missing):
+    """The pairs nearer than `within_m` among the first `n_listed` of `listed` (the broad
+    phase's candidates, every pair that can be), in that order: their exact distance
+    `exact[k]` into `d` and the bound of their rate under the step `dq`, the sum of their
+    shapes' `levers` @ |dq| (shapes `pa[k]`, `pb[k]`), into `reach`. A candidate whose tight
+    bound is below `within_m` (or not positive) and whose exact distance is not known yet
+    (NaN) goes into `missing` instead.
+
+    Returns:
+        The number of near pairs, or minus the number of missing ones (then `d` and `reach`
+        are incomplete: compute those and call again).
+    """
+    n_v = dq.shape[0]
+    m = n_missing = 0
+    for i in range(n_listed):
+        k = listed[i]
+        t = tight[k]
+        if not (t < within_m or t <= 0.0):
+            continue
+        e = exact[k]
+        if e != e:  # NaN: not computed at these placements
+            missing[n_missing] = k
+            n_missing += 1
+            continue
+        if not e < within_m:
+            continue
+        r = 0.0
+        for c in range(n_v):
+            step = abs(dq[c])
+            r += (levers[pa[k], c] + levers[pb[k], c]) * step
+        d[m] = e
+        reach[m] = r
+        m += 1
+    return -n_missing if n_missing else m

@@ -40,7 +40,7 @@ import pinocchio as pin
 from cram_teleop.core import description
 from cram_teleop.core import environment as _environment
 from cram_teleop.core._broad_phase import lower_bounds as _lower_bounds
-from cram_teleop.core._reach import joint_levers
+from cram_teleop.core._reach import joint_levers, pair_reach
 from cram_teleop.core._rows import pair_gradients as _pair_gradients
 from cram_teleop.core.clearance import Clearance
 from cram_teleop.core.environment import Environment, StartInCollision
@@ -287,9 +287,14 @@ class CollisionChecker:
                 support[g, idx : idx + nv] = 1.0
         self._support = _readonly(support)
         self._lever = joint_levers(model, joint, np.array(centres), np.array(radii))
+        if self._lever is not None:
+            self._lever = _readonly(self._lever)
         self._pa = self._kernel_args[5]
         self._pb = self._kernel_args[6]
         self._exact: dict[int, object] = {}
+        self._exact_m = np.full(len(pairs), np.nan)  # their distances (NaN: not computed)
+        self._reach_out = (np.empty(len(pairs)), np.empty(len(pairs)))
+        self._missing = np.empty(len(pairs), dtype=np.int64)
         # The robot's fixed geometry against the environment: checked once.
         if static:
             pin.updateGeometryPlacements(model, self._data, gm, self._gdata, pin.neutral(model))
@@ -353,6 +358,7 @@ class CollisionChecker:
         if key != self._placed_at:
             self._placed_at = self._jacobians_at = None  # until both are done
             self._exact.clear()
+            self._exact_m.fill(np.nan)
             pin.updateGeometryPlacements(self._model, self._data, self.geometry, self._gdata, q)
             self._bounds(q)
             self._placed_at = key
@@ -372,6 +378,7 @@ class CollisionChecker:
         r = self._exact.get(k)
         if r is None:
             r = self._exact[k] = pin.computeDistance(self.geometry, self._gdata, k)
+            self._exact_m[k] = r.min_distance
         return r
 
     def _near(self, q: np.ndarray, within_m: float) -> tuple[list[int], list]:
@@ -505,42 +512,50 @@ class CollisionChecker:
 
         Args:
             q: joint vector (n,) [m or rad]; trusted.
-            within_m: the influence distance [m].
+            within_m: the influence distance [m], finite.
         """
-        ks, results = self._near_listed(q, within_m)
+        self._raise_cutoff(within_m)
+        ks, results = self._near(q, within_m)
         d = np.array([r.min_distance for r in results], dtype=float)
         return NearPairs(d, self._gradients(q, ks, results))
 
     def near_reach(
         self, q: np.ndarray, dq: np.ndarray, within_m: float
     ) -> tuple[np.ndarray, np.ndarray] | None:
-        """The distances of the pairs nearer than `within_m` at q, as `near_rows`, and for
-        each a bound of |(dd/dq) . dq| [m] without its gradient: the first-order motion of
-        its two shapes' points under the step `dq`, sum_j |dq_j| lever_j (`core._reach`).
+        """The distances of the pairs nearer than `within_m` at q, the pairs of `near_rows`
+        in the broad phase's order, and for each a bound of |(dd/dq) . dq| [m] without its
+        gradient: the first-order motion of its two shapes' points under the step `dq`,
+        sum_j |dq_j| lever_j (`core._reach`).
 
         Returns:
             (distances (m,), bounds (m,)), or None when the robot's levers are not bounded.
         """
         if self._lever is None:
             return None
-        ks, results = self._near_listed(q, within_m)
-        d = np.array([r.min_distance for r in results], dtype=float)
-        moved = self._lever @ np.abs(dq)
-        k = np.array(ks, dtype=np.int64)
-        return d, moved[self._pa[k]] + moved[self._pb[k]]
+        self._raise_cutoff(within_m)
+        self._update(q)
+        d, reach = self._reach_out
+        args = (self._candidates, self._n_candidates, self._tight, self._exact_m, self._lever)
+        while True:
+            m = pair_reach(*args, self._pa, self._pb, dq, within_m, d, reach, self._missing)
+            if m >= 0:
+                return d[:m].copy(), reach[:m].copy()
+            for k in self._missing[:-m].tolist():
+                self._exact_distance(k)
 
-    def _near_listed(self, q: np.ndarray, within_m: float) -> tuple[list[int], list]:
-        """`_near`, the cutoff of the candidate list raised to `within_m` first: the
-        damper's d_i, whose pairs are then listed on every placement."""
-        if within_m > self._cutoff_m and math.isfinite(within_m):
-            self._cutoff_m = within_m
-        return self._near(q, within_m)
+    def _raise_cutoff(self, within_m: float) -> None:
+        """The candidates' cutoff raised to `within_m` (finite): the damper's d_i, whose
+        pairs are then listed on every placement."""
+        if not math.isfinite(within_m):
+            raise ValueError(f"within_m must be finite, not {within_m}")
+        self._cutoff_m = max(self._cutoff_m, within_m)
 
     def distances_unfiltered(self, q: np.ndarray) -> np.ndarray:
         """Every pair's distance through `pin.computeDistances` (no broad phase), (n_pairs,)
         [m]: the reference the broad phase is measured against."""
         self._placed_at = self._jacobians_at = None  # overwritten here
         self._exact.clear()
+        self._exact_m.fill(np.nan)
         pin.computeDistances(self._model, self._data, self.geometry, self._gdata, q)
         return np.array([r.min_distance for r in self._gdata.distanceResults])
 
