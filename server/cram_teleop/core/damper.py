@@ -140,7 +140,9 @@ def met_by_reach(b: np.ndarray, reach_m: np.ndarray) -> bool:
     `CollisionChecker.near_reach`): reach_k <= -b_k, so that `satisfied` holds for the
     rows themselves and the step is kept as it is, without computing the gradients. Never
     true for a pair below d_s that the step moves (b_k > 0)."""
-    return bool((reach_m * (1.0 + REACH_ROUNDING) <= -b).all())
+    grow = 1.0 + REACH_ROUNDING  # (a handful of pairs: floats, not NumPy's dispatch)
+    pairs = zip(np.ravel(reach_m).tolist(), np.ravel(b).tolist(), strict=True)
+    return all(r * grow <= -bk for r, bk in pairs)
 
 
 def satisfied(rows: DamperRows, dq: np.ndarray, tol_m: float = 0.0) -> bool:
