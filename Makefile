@@ -21,9 +21,9 @@ $(STAMP): pyproject.toml
 # The compiled IK kernels (numba caches them beside the source): compile once, up front,
 # rather than in the first process that needs them.
 KERNELS := $(VENV)/.kernels-compiled
-$(KERNELS): $(STAMP) server/cram_teleop/core/_kernels.py server/cram_teleop/core/_broad_phase.py server/cram_teleop/core/_rows.py
+$(KERNELS): $(STAMP) server/cram_teleop/core/_kernels.py server/cram_teleop/core/_broad_phase.py server/cram_teleop/core/_rows.py server/cram_teleop/core/_tick.py
 	@echo "compiling the IK and collision kernels (about 30 s, once)"
-	$(PY) -c "import cram_teleop.core._kernels, cram_teleop.core._broad_phase, cram_teleop.core._rows"
+	$(PY) -c "import cram_teleop.core._kernels, cram_teleop.core._broad_phase, cram_teleop.core._rows, cram_teleop.core._tick"
 	touch $@
 
 $(BENCH_STAMP): $(STAMP)

@@ -39,7 +39,7 @@ COPY . .
 # numba uses a cache directory only where it may write), so containers start without a compile.
 RUN pip install . \
     && cd / && rm -rf /opt/cram-teleop \
-    && python -c "import cram_teleop.core._kernels, cram_teleop.core._broad_phase, cram_teleop.core._rows" \
+    && python -c "import cram_teleop.core._kernels, cram_teleop.core._broad_phase, cram_teleop.core._rows, cram_teleop.core._tick" \
     && chown -R cram:cram /opt/numba-cache \
     && cram-teleop --help >/dev/null
 

@@ -216,6 +216,7 @@ class SafetyMachine(RuleBasedStateMachine):
 
     def __init__(self) -> None:
         super().__init__()
+        self.controller_kills = 0  # in this example
         self.rig.steps.append("--- a new example")
         self._start()
 
@@ -296,11 +297,16 @@ class SafetyMachine(RuleBasedStateMachine):
     # --- faults -------------------------------------------------------------------------
 
     # serve's supervisor gives up after 5 restarts within 60 s (a crash loop is not restarted
-    # for ever): the whole run kills the controller at most 3 times
-    @precondition(lambda self: self.rig.controller_kills < 3)
+    # for ever): each of the 4 examples kills the controller at most once. The limit is the
+    # example's own state: a precondition on state kept across examples (a count over the
+    # whole run) changes which rules a replayed prefix of draws selects, and hypothesis then
+    # fails the run as an inconsistent data generation (FlakyStrategyDefinition, seen once
+    # in six runs).
+    @precondition(lambda self: self.controller_kills < 1)
     @rule()
     @recorded
     def kill_controller(self) -> None:
+        self.controller_kills += 1
         self.rig.controller_kills += 1
         pid = child_pid(self.rig.server.proc.pid, b"controller")
         if pid is None:

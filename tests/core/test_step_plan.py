@@ -158,7 +158,8 @@ def test_the_plan_steps_as_the_reference_and_as_the_kernel_packed_by_hand(params
 
 
 def test_the_kernel_unpacks_its_plan_in_the_order_of_step_args():
-    src = textwrap.dedent(inspect.getsource(_kernels.ik_step.py_func))
+    # ik_step computes the kinematics and hands the plan on to ik_step_at, which unpacks it
+    src = textwrap.dedent(inspect.getsource(_kernels.ik_step_at.py_func))
     fn = ast.parse(src).body[0]
     unpack = next(
         s

@@ -219,11 +219,15 @@ def test_dockerfile_builds_the_app_as_a_non_root_user():
 
 
 def compiled_modules() -> list[str]:
-    """The core modules with numba kernels cached on disk (`@njit(..., cache=True)`)."""
+    """The core modules with numba kernels cached on disk (`@njit(..., cache=True)`, or
+    the options `_kernels._JIT`, which hold `cache=True`, as `@njit(..., **_JIT)`)."""
     core = REPO / "server" / "cram_teleop" / "core"
     sources = {p.stem: p.read_text(encoding="utf-8") for p in core.glob("*.py")}
+    assert '"cache": True' in sources["_kernels"]  # what `**_JIT` means
     return sorted(
-        name for name, text in sources.items() if "@njit(" in text and "cache=True" in text
+        name
+        for name, text in sources.items()
+        if "@njit(" in text and ("cache=True" in text or "**_JIT)" in text)
     )
 
 

@@ -37,6 +37,9 @@ Each file also has the URDF as an attachment ``cram.urdf`` (for Foxglove's 3D pa
 
 ``/cram/event`` and the session's ``start_stopped`` were added within format version 1:
 older files have neither and read as having no events and a start without the stop latched.
+The session's ``tick`` (``"compiled"``; added with the compiled tick) names the tick that
+recorded it; replay runs the same one, and a file without it (recorded before) through the
+NumPy reference tick it was recorded with, so that both stay bit-exact.
 
 Floats are written as their 8 bytes (protobuf `double`; format 2: Python's `json` shortest
 repr), so every value read back is the same float, bit for bit: the basis of bit-exact replay.
@@ -352,6 +355,7 @@ class SessionRecorder:
             "q_initial": q,
             "enable_on_connect": bool(ctrl.enable_on_connect),
             "start_stopped": bool(ctrl.started_stopped),
+            "tick": ctrl.tick_implementation,
             "robot": self._robot,
             "notes": self._notes,
         }

@@ -266,6 +266,7 @@ SCHEMAS: dict[str, dict] = {
             "q_initial": _VEC,
             "enable_on_connect": {"type": "boolean"},
             "start_stopped": {"type": "boolean"},
+            "tick": {"type": "string", "enum": ["compiled", "reference"]},
             "robot": {"type": "object"},
             "notes": {"type": "object"},
         }

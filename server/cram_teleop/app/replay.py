@@ -126,6 +126,8 @@ def replay_recording(recording: Recording) -> ReplayReport:
         enable_on_connect=bool(session["enable_on_connect"]),
         stopped=bool(session.get("start_stopped", False)),  # absent before it was recorded
         checker=_checker(robot, recording, before[-1] if before else None, warnings),
+        # the tick that recorded it: files from before the compiled tick name none
+        compiled=session.get("tick", "reference") == "compiled",
     )
     later_configs = {c["tick"]: c for c in recording.configs[1:]}
     missing = recording.missing_ticks()

@@ -45,20 +45,24 @@ from cram_teleop.control.drive_guard import (
     state_fault,
 )
 from cram_teleop.control.messages import Command, Event, EventKind, MeasuredState, TickInputs
-from cram_teleop.control.motion import integrate_twist, limit_ee_speed
 from cram_teleop.control.rate import OWN_STALL_PERIODS
 from cram_teleop.control.space import SpaceGuard
 from cram_teleop.control.status import Activity, Condition, Mode, Status, StatusCode, classify
+from cram_teleop.control.tick_motion import (
+    MotionPlan,
+    compiled_hold,
+    compiled_motion,
+    reference_hold,
+    reference_motion,
+)
 from cram_teleop.control.tick_state import STALL_PROGRESS as STALL_PROGRESS  # re-exported
 from cram_teleop.control.tick_state import TickState, track_activity
-from cram_teleop.core import measures
+from cram_teleop.core import _tick, measures
 from cram_teleop.core.clearance import Clearance
 from cram_teleop.core.collision import CollisionChecker
 from cram_teleop.core.environment import Environment
-from cram_teleop.core.ik import DampingMeasure, NullSpace, StepPlan, block_index
-from cram_teleop.core.limits import step_bounds
+from cram_teleop.core.ik import NullSpace, StepPlan, block_index
 from cram_teleop.core.robot import Robot
-from cram_teleop.core.transforms import interpolate_pose, matrix_to_wxyz, pose_error
 from cram_teleop.errors import InvalidInput
 
 INVALID_INPUT_HOLD_S = 0.25  # how long INVALID_INPUT stays the status after a rejection
@@ -89,6 +93,8 @@ class Controller:
         checker: the pairs of the robot and an environment, or None (no environment): the
             clearance is then computed every tick and every step is constrained by the
             velocity damper and guarded (`control.space`).
+        compiled: run the tick's motion compiled (`tick_motion.compiled_motion`); False runs
+            the NumPy reference it is tested against (`tick_motion.reference_motion`).
 
     Raises:
         StartInCollision: `q_initial`'s clearance is at or below the security distance.
@@ -103,8 +109,13 @@ class Controller:
         enable_on_connect: bool = True,
         stopped: bool = False,
         checker: CollisionChecker | None = None,
+        compiled: bool = True,
     ) -> None:
         self.robot = robot.copy()
+        self._motion = compiled_motion if compiled else reference_motion
+        self._held = compiled_hold if compiled else reference_hold
+        self._faults_key: tuple | None = None  # (boundary, own) counts of `_faults`
+        self._faults: dict[str, int] = {}
         self._detail = True
         self.enable_on_connect = enable_on_connect and not stopped
         self.started_stopped = stopped
@@ -138,6 +149,8 @@ class Controller:
         self._config, self._limits, self._params = config, limits, params
         self._plan, self._plan_polish, self._approach_fraction = plan, plan_polish, approach
         self._W, self._block_index = config.ik.W, index
+        self._motion_plan = MotionPlan(self.robot, config, limits, plan, plan_polish, approach)
+        self._dt, self._threshold = config.dt, config.ik.threshold
 
     # --- the tick -----------------------------------------------------------------------
 
@@ -169,7 +182,7 @@ class Controller:
             # either order.
             s.dead_at = -math.inf if inputs.drive_alive else now
         if s.last_tick_at is not None:
-            stall = now - s.last_tick_at - OWN_STALL_PERIODS * self._config.dt
+            stall = now - s.last_tick_at - OWN_STALL_PERIODS * self._dt
             if stall > 0:
                 s.own_stall_s += stall
         s.last_tick_at = now
@@ -211,7 +224,16 @@ class Controller:
         m = inputs.measured
         if m is None:
             return None
-        bad = state_fault(m.position, None, self._state_min, self._state_max)
+        p = m.position
+        if (
+            type(p) is np.ndarray
+            and p.dtype == np.float64
+            and p.shape == self._state_min.shape
+            and _tick.state_in_bounds(p, self._state_min, self._state_max)
+        ):
+            bad = None  # finite and in range: the common state, checked compiled
+        else:
+            bad = state_fault(p, None, self._state_min, self._state_max)
         if (
             bad is None
             and s.last_seq is not None
@@ -353,15 +375,18 @@ class Controller:
             s.mode, code = Mode.DRIVE_LOST, StatusCode.DRIVE_LOST
         else:
             s.mode, code = Mode.DRIVE_FAULT, StatusCode.DRIVE_FAULT
-        T, J = self.robot.kinematics(s.q)
+        T, J, harmonic, wxyz = self._held(self._motion_plan, s.q)
         zero = np.zeros_like(s.q)
         cmd = Command(s.q.copy(), zero, enabled=False, stop_latched=s.stop_latched)
-        return cmd, self._status(now, code, T, J, 0.0, math.nan, math.nan, saturated=False)
+        status = self._status(
+            now, code, T, J, wxyz, 0.0, math.nan, math.nan, saturated=False, harmonic=harmonic
+        )
+        return cmd, status
 
     def _move(self, now: float) -> tuple[Command, Status]:
         s = self._s
         cfg = self._config
-        dt = cfg.dt
+        dt = self._dt
         # expire jogs (hold-to-run)
         for attr in ("twist", "joint_jog"):
             jog = getattr(s, attr)
@@ -369,88 +394,30 @@ class Controller:
                 setattr(s, attr, None)
                 s.stale_halt = True
                 s.target = None
-        plan = self._plan
-        lam = 0.0
-        err_p = err_r = math.nan
-        harmonic = None
-        lo, hi = step_bounds(s.q, self._limits, dt, s.dq_prev)
         if s.joint_jog is not None:
             s.mode = Mode.JOINT_JOG
-            T, J = self.robot.kinematics(s.q)
-            dq = np.clip(s.joint_jog[0].velocity * dt, lo, hi)  # within a_max of dq_prev
+        elif s.twist is not None:
+            s.mode = Mode.TWIST_JOG
+        elif s.target is not None:
+            s.mode = Mode.TARGET
         else:
-            T_cur = None
-            if s.twist is not None:
-                s.mode = Mode.TWIST_JOG
-                T_cur = self.robot.fk(s.q)
-                T_goal = integrate_twist(
-                    T_cur, s.twist[0], dt, cfg.ee_speed_max, cfg.ee_angular_speed_max
-                )
-            elif s.target is not None:
-                s.mode = Mode.TARGET
-                T_cur = self.robot.fk(s.q)
-                e = pose_error(s.target.T_base_target, T_cur)
-                err_p, err_r = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
-                if s.stalled:
-                    T_goal = None  # given up: brake to rest and stay there
-                else:
-                    # Ask for a fixed fraction of the remaining error per tick (the IK step
-                    # clamps it to the speed limit further out): the commanded speed then
-                    # falls in proportion to the distance left, at a rate every joint's
-                    # a_max / v_max allows, so the approach stops at the target instead of
-                    # overshooting it under the acceleration limits.
-                    g = self._approach_fraction
-                    T_goal = interpolate_pose(T_cur, s.target.T_base_target, g)
-                    # Self-motion stops for the final approach (where the step is below the
-                    # speed limit): what it leaks into the task each tick would otherwise
-                    # hold the error at leak / g, and the arm must come to rest to settle.
-                    p = self._params
-                    if g * err_p <= p.max_linear_step and g * err_r <= p.max_angular_step:
-                        s.polish = True
-                    if s.polish:
-                        plan = self._plan_polish
-            else:
-                s.mode = Mode.HOLD
-                T_goal = None
-            if T_goal is None:
-                T, J = self.robot.kinematics(s.q)
-                dq = np.clip(np.zeros_like(s.q), lo, hi)  # decelerate within a_max
-            else:
-                r = plan.step(s.q, T_goal, dt=dt, dq_prev=s.dq_prev, bounds=(lo, hi))
-                T, J, dq, lam = r.T_base_ee, r.J_base, r.dq, r.lam
-                if self._space is not None:  # the clearance self-motion (off by default)
-                    rate, d_ds = cfg.clearance_null_space_rate, cfg.space_distances[:2]
-                    dq = self._space.null_step(s.q, J, dq, dt, (lo, hi), rate, d_ds)
-                if self._config.ik.damping is DampingMeasure.HARMONIC:
-                    harmonic = r.measure
-        speeds = (cfg.ee_speed_max, cfg.ee_angular_speed_max)
-        dq = limit_ee_speed(
-            self.robot, self._limits, s.q, s.dq_prev, T, J, dq, dt, (lo, hi), speeds
+            s.mode = Mode.HOLD
+        T, J, q_next, dq, lam, err_p, err_r, harmonic, at_limit, wxyz, dq_abs_max = self._motion(
+            self._motion_plan, s, self._space
         )
-        q_next = np.clip(s.q + dq, self._limits.q_min, self._limits.q_max)
-        dq = q_next - s.q
-        s.damper_limited = s.collision_stop = False
-        if self._space is not None:
-            ctx = (self.robot, self._limits, s.q, q_next, dq, dt, (lo, hi), J, speeds)
-            jog = s.mode in (Mode.TWIST_JOG, Mode.JOINT_JOG)  # shortened, not projected
-            r = self._space.step(*ctx, cfg.space_distances, jog)
-            q_next, dq, s.damper_limited, s.collision_stop = r
-            if s.damper_limited or s.collision_stop:
-                s.damper_at = now
-        # a joint sits at its (margin-shrunk) limit
-        at_limit = bool(
-            np.any(q_next <= self._limits.q_min + AT_LIMIT_EPS)
-            or np.any(q_next >= self._limits.q_max - AT_LIMIT_EPS)
-        )
+        if s.damper_limited or s.collision_stop:
+            s.damper_at = now
+        q_next.setflags(write=False)  # the command, the status and the next tick share it
         s.q = q_next
         s.dq_prev = dq
-        activity = track_activity(s, cfg, now, err_p, err_r, dq)
-        cmd = Command(q_next.copy(), dq / dt, enabled=True, stop_latched=False)
+        activity = track_activity(s, cfg, now, err_p, err_r, dq_abs_max)
+        cmd = Command(q_next, dq / dt, enabled=True, stop_latched=False)
         status = self._status(
             now,
             None,
             T,
             J,
+            wxyz,
             lam,
             err_p,
             err_r,
@@ -458,7 +425,7 @@ class Controller:
             harmonic=harmonic,
             activity=activity,
         )
-        if s.mode is Mode.HOLD and not dq.any():
+        if s.mode is Mode.HOLD and dq_abs_max == 0.0:
             s.stale_halt = False  # the expired jog has braked to rest: nothing is wrong now
         return cmd, status
 
@@ -470,6 +437,7 @@ class Controller:
         code,
         T,
         J,
+        wxyz,
         lam,
         err_p,
         err_r,
@@ -481,10 +449,13 @@ class Controller:
         """The tick's status; `code` None: classified here; `activity` None: holding
         (stopped or drive lost)."""
         s = self._s
-        block = J[self._block_index]
-        m = measures.all_measures(block, self._W) if self._detail else None
+        m = measures.all_measures(J[self._block_index], self._W) if self._detail else None
         if harmonic is None:
-            harmonic = m.harmonic_isotropy if m is not None else measures.harmonic_isotropy(block)
+            harmonic = (
+                m.harmonic_isotropy
+                if m is not None
+                else measures.harmonic_isotropy(J[self._block_index])
+            )
         if activity is None:
             if s.stop_latched:
                 activity = Activity.STOPPED
@@ -498,18 +469,18 @@ class Controller:
         if m is None and code is not s.last_code:
             # the loop publishes every change of code, also on ticks without detail: such a
             # status must carry its measures too (readers take the newest status as a whole)
-            m = measures.all_measures(block, self._W)
+            m = measures.all_measures(J[self._block_index], self._W)
         s.last_code = code
-        return Status(
+        return Status.of(
             tick=s.tick,
             time=now,
             code=code,
             mode=s.mode,
             source=s.source,
-            q_command=s.q.copy(),
+            q_command=s.q if not s.q.flags.writeable else s.q.copy(),
             q_measured=None if s.measured is None else np.asarray(s.measured.position).copy(),
             ee_position=T[:3, 3].copy(),
-            ee_wxyz=matrix_to_wxyz(T[:3, :3]),
+            ee_wxyz=wxyz,
             target=s.target,
             measures=m,
             lam=lam,
@@ -524,26 +495,41 @@ class Controller:
             activity=activity,
             conditions=conditions,
             drive_fault=s.drive_fault,
-            drive_faults={
-                k: s.boundary_faults.get(k, 0) + s.own_faults.get(k, 0)
-                for k in (kind.value for kind in DriveFaultKind)
-            },
+            drive_faults=self._fault_counts(),
             clearance=self.clearance,
             environment=None if self._space is None else self._space.environment_name,
             environment_version=s.environment_version,
         )
 
+    def _fault_counts(self) -> dict[str, int]:
+        """Rejected drive states by kind (the guard's and the controller's own), a new dict
+        only when a count changed: statuses share it and never change it."""
+        s = self._s
+        key = (s.boundary_faults, s.own_faults)
+        if key != self._faults_key:
+            self._faults = {
+                k: s.boundary_faults.get(k, 0) + s.own_faults.get(k, 0)
+                for k in (kind.value for kind in DriveFaultKind)
+            }
+            self._faults_key = (dict(s.boundary_faults), dict(s.own_faults))
+        return self._faults
+
     def _conditions(self, now, harmonic, at_limit) -> tuple[Condition, ...]:
         s = self._s
-        held = (
-            (Condition.INVALID_INPUT, now - s.rejected_at <= INVALID_INPUT_HOLD_S),
-            (Condition.INPUT_STALE, s.stale_halt),
-            (Condition.JOINT_LIMIT, at_limit),
-            (Condition.NEAR_SINGULAR, bool(harmonic < self._config.ik.threshold)),
-            (Condition.NEAR_COLLISION, s.damper_limited or (s.stalled and s.blocked)),
-            (Condition.COLLISION_STOP, s.collision_stop),
-        )
-        return tuple(c for c, holds in held if holds)
+        held = []
+        if now - s.rejected_at <= INVALID_INPUT_HOLD_S:
+            held.append(Condition.INVALID_INPUT)
+        if s.stale_halt:
+            held.append(Condition.INPUT_STALE)
+        if at_limit:
+            held.append(Condition.JOINT_LIMIT)
+        if harmonic < self._threshold:
+            held.append(Condition.NEAR_SINGULAR)
+        if s.damper_limited or (s.stalled and s.blocked):
+            held.append(Condition.NEAR_COLLISION)
+        if s.collision_stop:
+            held.append(Condition.COLLISION_STOP)
+        return tuple(held)
 
     def replace_environment(self, now: float, checker: CollisionChecker | None) -> bool:
         """Put `checker` (None: no environment) in force between two ticks, unless the
@@ -564,6 +550,11 @@ class Controller:
         return True
 
     # --- read-only views for the loop ---------------------------------------------------
+
+    @property
+    def tick_implementation(self) -> str:
+        """ "compiled" or "reference" (`tick_motion`): what a recording names for its replay."""
+        return "compiled" if self._motion is compiled_motion else "reference"
 
     @property
     def ticks(self) -> int:

@@ -317,6 +317,25 @@ class Status:
         ),
     )
 
+    @classmethod
+    def of(cls, **values: Any) -> Status:
+        """The status with these field values, every field given by name.
+
+        The controller builds one status per tick: this skips the dataclass `__init__`'s
+        per-field `object.__setattr__` of a frozen class (about 4 µs of the tick), and is
+        otherwise `Status(**values)` (`tests/control/test_status.py` checks it).
+
+        Raises:
+            TypeError: a field is missing or a name is not a field.
+        """
+        if values.keys() != _STATUS_FIELDS:
+            missing = sorted(_STATUS_FIELDS - values.keys())
+            unknown = sorted(values.keys() - _STATUS_FIELDS)
+            raise TypeError(f"Status.of: missing fields {missing}, unknown {unknown}")
+        status = object.__new__(cls)
+        status.__dict__.update(values)  # frozen blocks __setattr__, not the instance dict
+        return status
+
     def to_json(self) -> dict:
         """The status as strict JSON (non-finite numbers are None), keys as `status_wire`."""
         d: dict[str, Any] = {}
@@ -327,6 +346,9 @@ class Status:
             else:
                 d.setdefault(path[0], {})[path[1]] = value
         return d
+
+
+_STATUS_FIELDS = frozenset(f.name for f in dataclasses.fields(Status))
 
 
 def _plain(value: Any) -> Any:

@@ -66,7 +66,7 @@ STALL_PROGRESS = 0.02
 
 
 def track_activity(
-    s: TickState, cfg: ControllerConfig, now: float, err_p: float, err_r: float, dq: np.ndarray
+    s: TickState, cfg: ControllerConfig, now: float, err_p: float, err_r: float, dq_abs_max: float
 ) -> Activity:
     """What the arm does this tick; tracks a target's convergence and stall.
 
@@ -75,7 +75,8 @@ def track_activity(
     `settle_time_s` in a row. Stalled means the error (in multiples of the tolerances)
     has not shrunk by `STALL_PROGRESS` for `stall_time_s` while outside the tolerance:
     the target is given up, the arm brakes, and once at rest the activity is
-    UNREACHABLE until a new target; `blocked` when the velocity damper limited the
+    UNREACHABLE until a new target; `dq_abs_max` is the tick's largest joint step
+    max |dq| [m or rad]; `blocked` when the velocity damper limited the
     motion within the last `stall_time_s` (a wall in the way).
     """
     if s.mode in (Mode.TWIST_JOG, Mode.JOINT_JOG):
@@ -83,11 +84,11 @@ def track_activity(
     if s.mode is not Mode.TARGET:
         return Activity.HOLDING
     if s.stalled:
-        return Activity.TRACKING if dq.any() else Activity.UNREACHABLE
+        return Activity.TRACKING if dq_abs_max > 0.0 else Activity.UNREACHABLE
     tol_p, tol_r = cfg.converged_position_m, cfg.converged_rotation_rad
     if err_p <= tol_p and err_r <= tol_r:
         s.best_at = now  # settling, not stalled
-        if float(np.max(np.abs(dq))) > cfg.rest_velocity * cfg.dt:
+        if dq_abs_max > cfg.rest_velocity * cfg.dt:
             s.settled_since = None
             return Activity.TRACKING
         if s.settled_since is None:

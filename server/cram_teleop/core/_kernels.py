@@ -542,15 +542,13 @@ _IK_STEP_ARGS = (
 )
 
 
-@njit(_IK_STEP_ARGS, **_JIT)
-def ik_step(q, T_target, plan, H_given, dt, dq_prev, lo_given, hi_given, q_next, dq, T, J):
-    """One damped-least-squares step (eq. 21), see ik.StepPlan.step; `plan`: a plain-tuple StepArgs.
-    Writes q_next, dq, T, J; returns (lam, measure, error_position, error_rotation, saturated)."""
-    placements, axes, revolute, lim, fparams, iparams, cols, W = plan  # StepArgs' order
+@njit(**_JIT)
+def ik_step_at(q, T_target, plan, H_given, dt, dq_prev, lo_given, hi_given, q_next, dq, T, J):
+    """`ik_step` with T and J at q already computed (by `chain_kinematics` of the plan)."""
+    placements, axes, revolute, lim, fparams, iparams, cols, W = plan  # noqa: RUF059 (StepArgs' order)
     n = q.shape[0]
     damping, null_mode = iparams[CODE.damping], iparams[CODE.null_mode]
     row0, row1 = iparams[CODE.row0], iparams[CODE.row1]
-    chain_kinematics(q, placements[:n], axes, revolute, iparams[CODE.ee_joint], placements[n], T, J)
     e = np.empty(6)
     pose_error(T_target, T, e)
     err_p = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
@@ -597,3 +595,14 @@ def ik_step(q, T_target, plan, H_given, dt, dq_prev, lo_given, hi_given, q_next,
     for j in range(n):
         q_next[j] = q[j] + dq[j]
     return lam, value, err_p, err_r, saturated
+
+
+@njit(_IK_STEP_ARGS, **_JIT)
+def ik_step(q, T_target, plan, H_given, dt, dq_prev, lo_given, hi_given, q_next, dq, T, J):
+    """One damped-least-squares step (eq. 21), see ik.StepPlan.step; `plan`: a plain-tuple StepArgs.
+    Writes q_next, dq, T, J; returns (lam, measure, error_position, error_rotation, saturated)."""
+    placements, axes, revolute = plan[0], plan[1], plan[2]
+    n = q.shape[0]
+    ee_joint = plan[5][CODE.ee_joint]
+    chain_kinematics(q, placements[:n], axes, revolute, ee_joint, placements[n], T, J)
+    return ik_step_at(q, T_target, plan, H_given, dt, dq_prev, lo_given, hi_given, q_next, dq, T, J)
