@@ -17,6 +17,13 @@ the scene and ~200 requests/s on the API, to compare the loop's jitter with and 
 
     python bench/bench_loop.py [--seconds 10] [--trials 40] [--controls 10] [--load]
         [--environment robot_description/environments/wing_bay.urdf]
+        [--load-rates 500,1000] [--load-runs 3] [--load-only]
+
+The loaded serve records its session (the default) into a temporary folder, removed at the
+end: issue 15's full load is three browsers, ~200 requests/s and recording on. With
+`--load-runs 3 --load-rates 500,1000` it runs three consecutive loaded runs at each rate
+and prints each run's p99 and max at the end (issue 15: at 1 kHz p99 <= 0.25 ms and max <=
+2 ms in each of three runs; at 500 Hz p99 <= 0.15 ms).
 
 With `--environment FILE`, the load part runs twice in the same run: serve without an
 environment, then serve in FILE (the clearance, the damper and the guard on every tick).
@@ -27,8 +34,11 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import shutil
+import tempfile
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -401,13 +411,17 @@ def fmt_ms(value_ms: float) -> str:
     return f"{value_ms:.2f} ms" if math.isfinite(value_ms) else "timeout"
 
 
-def run_load(seconds: float, env: str | None) -> None:
-    """serve at 500 Hz (with `--environment env` if given): its loop at rest, then under
-    three browsers on the scene and ~200 requests/s on the API."""
+def run_load(seconds: float, env: str | None, rate: int = 500) -> dict:
+    """serve at `rate` Hz, recording on (with `--environment env` if given): its loop at rest,
+    then under three browsers on the scene and ~200 requests/s on the API. Returns the loaded
+    phase's statistics."""
     token = "benchtoken123"
     api, viser, zport = free_port(), free_port(), free_port()
     extra = ("--environment", env) if env else ()
-    serve = spawn_serve(api, viser, zport, token, *extra)
+    data = tempfile.mkdtemp(prefix="bench-loop-")  # the recording, removed afterwards
+    serve = spawn_serve(
+        api, viser, zport, token, "--rate-hz", str(rate), "--data-dir", data, *extra
+    )
     where = f", in {os.path.basename(env)}" if env else ""
     try:
         with open_session("peer", [], [f"tcp/127.0.0.1:{zport}"]) as session:
@@ -416,21 +430,26 @@ def run_load(seconds: float, env: str | None) -> None:
                 raise SystemExit(f"serve did not start: {client.status}")
             base = sample_loop(client, seconds)
             print(
-                f"| 500 Hz, serve with scene, no clients{where} | {base['rate_hz']:.1f} | {base['median_ms']:.3f} | {base['p99_ms']:.3f} | {base['max_ms']:.3f} |"
+                f"| {rate} Hz, serve with scene, recording, no clients{where} | {base['rate_hz']:.1f} | {base['median_ms']:.3f} | {base['p99_ms']:.3f} | {base['max_ms']:.3f} |"
             )
             stop, threads = start_load(api, viser, token, seconds)
             time.sleep(3)
             loaded = sample_loop(client, seconds)
             stop.set()
             print(
-                f"| 500 Hz, 3 browsers + 200 req/s API{where} | {loaded['rate_hz']:.1f} | {loaded['median_ms']:.3f} | {loaded['p99_ms']:.3f} | {loaded['max_ms']:.3f} |"
+                f"| {rate} Hz, 3 browsers + 200 req/s API + recording{where} | {loaded['rate_hz']:.1f} | {loaded['median_ms']:.3f} | {loaded['p99_ms']:.3f} | {loaded['max_ms']:.3f} |"
             )
             for t in threads:
                 t.join(10)
             client.close()
+            recorded = sum(f.stat().st_size for f in Path(data).glob("**/*.mcap"))
+            if not recorded:
+                raise SystemExit("serve recorded nothing: the load was not the full load")
+            return loaded
     finally:
         serve.terminate()
         serve.wait(10)
+        shutil.rmtree(data, ignore_errors=True)
 
 
 def main(
@@ -439,12 +458,15 @@ def main(
     controls: int = 10,
     load: bool = False,
     environment: str | None = None,
+    load_rates: tuple[int, ...] = (500,),
+    load_runs: int = 1,
+    skip_bare: bool = False,
 ) -> int:
     print(f"{os.cpu_count()} CPUs, load average at the start {os.getloadavg()[0]:.1f}\n")
     print("| case | rate [Hz] | median [ms] | p99 [ms] | max [ms] |")
     print("|---|---|---|---|---|")
     results = {}
-    for rate in (500, 1000):
+    for rate in () if skip_bare else (500, 1000):
         for attempt in range(2):
             if run_rate(rate, seconds, trials, controls, results):
                 break
@@ -453,8 +475,18 @@ def main(
             )
     if load:
         # with --environment: the same load on serve without it, then with it, in this run
-        for env in (None, environment) if environment else (None,):
-            run_load(seconds, env)
+        for run in range(load_runs):
+            for rate in load_rates:
+                for env in (None, environment) if environment else (None,):
+                    r = run_load(seconds, env, rate)
+                    results.setdefault("loaded", []).append((run + 1, rate, env, r))
+        print("\nloaded runs (worst 0.5 s sample of each): run, rate, p99 [ms], max [ms]")
+        for run, rate, env, r in results["loaded"]:
+            where = f" in {os.path.basename(env)}" if env else ""
+            print(f"  run {run}, {rate} Hz{where}: p99 {r['p99_ms']:.3f}, max {r['max_ms']:.3f}")
+    if skip_bare:
+        print(f"{os.cpu_count()} CPUs, load average at the end {os.getloadavg()[0]:.1f}")
+        return 0
     if "latency" not in results:
         raise SystemExit("the 500 Hz controller/drive never came up: no latency trials")
     lat = results["latency"]
@@ -501,5 +533,30 @@ if __name__ == "__main__":
         metavar="FILE",
         help="with --load: the load run again with serve --environment FILE, in the same run",
     )
+    parser.add_argument(
+        "--load-rates",
+        default="500",
+        help="with --load: the control rates [Hz] of the loaded serve, comma-separated",
+    )
+    parser.add_argument(
+        "--load-runs", type=int, default=1, help="with --load: repeat the loaded runs N times"
+    )
+    parser.add_argument(
+        "--load-only",
+        action="store_true",
+        help="with --load: skip the bare controller + drive rows and the latency trials",
+    )
     a = parser.parse_args()
-    raise SystemExit(main(a.seconds, a.trials, a.controls, a.load, a.environment))
+    rates = tuple(int(r) for r in a.load_rates.split(","))
+    raise SystemExit(
+        main(
+            a.seconds,
+            a.trials,
+            a.controls,
+            a.load,
+            a.environment,
+            rates,
+            a.load_runs,
+            a.load_only,
+        )
+    )

@@ -11,8 +11,10 @@ null space and the end-effector speed limit active. Beside it in the same run:
 Both controllers track the same cycle of pose targets from the same start on simulated time
 with an ideal drive (each command is the next measured state), a new state every tick, the
 status detail (the measures) on every 25th tick as the 500 Hz loop asks for it at 20 Hz.
-The target cycle moves the tip fast enough that the end-effector speed limit binds on the
-way out, and the null space (joint-limit avoidance, eqs. 21-24) is on (the default). The
+The target cycle moves the tip far enough that the task step runs at its planning clamp
+(`PLANNING_SPEED_FRACTION` x the end-effector speed limit per tick) on the way out, so the
+end-effector speed limiter is evaluated on every tick with the tip at 0.9 of its limit (it
+cuts only where the null space would push the tip past it); and the null space (joint-limit avoidance, eqs. 21-24) is on (the default). The
 cases run interleaved in blocks, so that a shared machine's load falls on all alike; each
 tick's wall time is taken around `tick` alone. Prints median, p99 and max [µs] and the ratio
 of each median to the floor's, and checks that the two controllers' commands agree.
@@ -153,13 +155,14 @@ def main(ticks: int = 20000, block: int = 500) -> None:
         )
     a, b = np.asarray(compiled.commands), np.asarray(reference.commands)
     print(f"# largest |compiled - reference| command over the run: {np.abs(a - b).max():.1e}")
-    bound = sum(
-        1
-        for q0, q1 in zip(compiled.commands, compiled.commands[1:], strict=False)
-        if np.linalg.norm(robot.fk(q1)[:3, 3] - robot.fk(q0)[:3, 3])
-        >= 0.999 * config.ee_speed_max * config.dt
+    tip = np.array([robot.fk(q)[:3, 3] for q in compiled.commands])
+    tip_speed = np.linalg.norm(np.diff(tip, axis=0), axis=1) / config.dt
+    clamp = config.tick_params().max_linear_step / config.dt
+    print(
+        f"# tip speed (compiled): max {tip_speed.max():.4f} m/s, EE limit "
+        f"{config.ee_speed_max} m/s; ticks at >= 99 % of the planning clamp ({clamp:.4f} m/s): "
+        f"{int((tip_speed >= 0.99 * clamp).sum())} of {compiled.ticks}"
     )
-    print(f"# ticks at the EE speed limit (compiled): {bound} of {compiled.ticks}")
     target = "met" if (floor and np.median(compiled.times_ns) <= 25e3) else "not met"
     print(f"# issue 15's median target (<= 25 µs, absolute): {target} in this run")
 

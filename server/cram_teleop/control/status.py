@@ -323,7 +323,7 @@ class Status:
 
         The controller builds one status per tick: this skips the dataclass `__init__`'s
         per-field `object.__setattr__` of a frozen class (about 4 µs of the tick), and is
-        otherwise `Status(**values)` (`tests/control/test_status.py` checks it).
+        otherwise `Status(**values)` (`tests/control/test_status_of.py` checks it).
 
         Raises:
             TypeError: a field is missing or a name is not a field.
