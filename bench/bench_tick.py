@@ -11,10 +11,12 @@ null space and the end-effector speed limit active. Beside it in the same run:
 Both controllers track the same cycle of pose targets from the same start on simulated time
 with an ideal drive (each command is the next measured state), a new state every tick, the
 status detail (the measures) on every 25th tick as the 500 Hz loop asks for it at 20 Hz.
-The target cycle moves the tip far enough that the task step runs at its planning clamp
-(`PLANNING_SPEED_FRACTION` x the end-effector speed limit per tick) on the way out, so the
-end-effector speed limiter is evaluated on every tick with the tip at 0.9 of its limit (it
-cuts only where the null space would push the tip past it); and the null space (joint-limit avoidance, eqs. 21-24) is on (the default). The
+The end-effector speed limiter is on and runs every tick
+(`limit_ee_speed`, a full evaluation of the step's tip displacement); the target cycle moves
+the tip at up to about 0.9 of that limit, the task step's planning clamp
+(`PLANNING_SPEED_FRACTION`), which the approach reaches only briefly (the script prints the
+tip's peak speed and the ticks at the clamp); and the null space (joint-limit avoidance,
+eqs. 21-24) is on (the default). The
 cases run interleaved in blocks, so that a shared machine's load falls on all alike; each
 tick's wall time is taken around `tick` alone. Prints median, p99 and max [µs] and the ratio
 of each median to the floor's, and checks that the two controllers' commands agree.
@@ -107,7 +109,7 @@ class Floor:
 
 def target_cycle(robot) -> list:
     """Tip positions about the start's, its orientation kept: 150 mm out along x, back, 100 mm
-    along y and z, back: far enough that the speed limit binds on the way."""
+    along y and z, back: far enough that the approach nears the planning clamp on the way."""
     T0 = robot.fk(Q0)
     p0, wxyz = T0[:3, 3], matrix_to_wxyz(T0[:3, :3])
     offsets = [(0.15, 0, 0), (0, 0, 0), (0, 0.1, 0.05), (0, -0.05, -0.1), (0, 0, 0)]
