@@ -25,6 +25,11 @@ change that keeps the commands keeps all three digests.
 BLAS and OpenMP are pinned to one thread before numpy is imported, as in the control loop.
 
     python bench/bench_space_tick.py [--ticks 20000] [--block 250] [--wall-mm 30]
+                                     [--profile b|c]
+
+`--profile b` (or c) also runs cProfile around that scenario's ticks alone (not the setup,
+not the analysis after the run) and prints its functions by their own time, then by their
+cumulative time (cProfile's overhead inflates every figure of that scenario: read the shares).
 """
 
 from __future__ import annotations
@@ -35,8 +40,10 @@ os.environ["OMP_NUM_THREADS"] = "1"
 os.environ["OPENBLAS_NUM_THREADS"] = "1"
 
 import argparse
+import cProfile
 import hashlib
 import platform
+import pstats
 import time
 
 import numpy as np
@@ -87,6 +94,7 @@ class Rig:
         self.limited = self.held = self.ticks = 0
         self.digest = hashlib.sha256()
         self.sampled_q: list[np.ndarray] = []  # every LEAST_EVERY-th command, untimed
+        self.profiler: cProfile.Profile | None = None  # set after the start: its ticks only
         while not self._tick(False).enabled:  # the drive settles, the controller enables
             pass
 
@@ -95,9 +103,13 @@ class Rig:
         self.seq += 1
         inputs = TickInputs(target=target, measured=MeasuredState(self.q.copy(), self.seq, self.t))
         detail = (self.ctrl.ticks + 1) % DETAIL_EVERY == 0
+        if timed and self.profiler is not None:
+            self.profiler.enable()
         t0 = time.perf_counter_ns()
         cmd, status = self.ctrl.tick(self.t, inputs, detail=detail)
         elapsed = time.perf_counter_ns() - t0
+        if timed and self.profiler is not None:
+            self.profiler.disable()
         if timed:
             self.times_ns.append(elapsed)
             self.ticks += 1
@@ -148,7 +160,9 @@ def target_cycle(T_base_tip: np.ndarray) -> list:
     return [parse_pose(p0 + d, wxyz) for d in offsets]
 
 
-def main(ticks: int = 20000, block: int = 250, wall_mm: float = 30.0) -> None:
+def main(
+    ticks: int = 20000, block: int = 250, wall_mm: float = 30.0, profile: str | None = None
+) -> None:
     robot = load_robot()
     config = ControllerConfig.from_robot(robot)
     bay_path = collision.default_environments_dir() / "wing_bay.urdf"
@@ -168,6 +182,10 @@ def main(ticks: int = 20000, block: int = 250, wall_mm: float = 30.0) -> None:
         ),
     }
     order = list(rigs)
+    profiled = None
+    if profile is not None:
+        profiled = next(r for n, r in rigs.items() if n.startswith(f"({profile})"))
+        profiled.profiler = cProfile.Profile()
     done = 0
     while done < ticks:
         n = min(block, ticks - done)
@@ -224,6 +242,11 @@ def main(ticks: int = 20000, block: int = 250, wall_mm: float = 30.0) -> None:
     a, b = list(rigs.values())[:2]
     same = a.digest.digest() == b.digest.digest()
     print(f"# (b)'s commands identical to (a)'s, bit for bit: {'yes' if same else 'NO'}")
+    if profiled is not None:
+        print(f"# cProfile of ({profile})'s {profiled.ticks} timed ticks")
+        stats = pstats.Stats(profiled.profiler)
+        stats.sort_stats("tottime").print_stats(25)
+        stats.sort_stats("cumulative").print_stats(25)
 
 
 if __name__ == "__main__":
@@ -231,4 +254,5 @@ if __name__ == "__main__":
     parser.add_argument("--ticks", type=int, default=20000)
     parser.add_argument("--block", type=int, default=250)
     parser.add_argument("--wall-mm", type=float, default=30.0)
+    parser.add_argument("--profile", choices=("b", "c"), default=None)
     main(**vars(parser.parse_args()))

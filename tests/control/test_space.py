@@ -19,6 +19,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from cram_teleop.control import tick_motion
 from cram_teleop.control.config import ControllerConfig
 from cram_teleop.control.controller import (
     Activity,
@@ -381,3 +382,44 @@ def test_the_clearance_null_space_step_follows_the_finite_difference_gradient():
     measured = _ball_pair(rig, q0 + dq).distance_m - _ball_pair(rig, q0).distance_m
     assert predicted > 0
     assert measured == pytest.approx(predicted, abs=10 * float(dq @ dq) + CLEARANCE_TOL_M)
+
+
+# --- what the compiled motion reports of the guarded command ---------------------------------
+
+
+def test_the_limit_flag_and_largest_step_are_those_of_the_published_command():
+    """The compiled motion keeps its kernel's at-limit flag and max |dq| when the guard
+    returns the step unchanged (the same arrays) and recomputes them when the damper changes
+    it or the guard holds: either way they describe the command that is published. Checked
+    here from each command itself, over a target behind the wall (the damper binds), a
+    joint jog into joint 8's upper limit (at the limit, the step kept) and free ticks."""
+    rig = Rig(WALL)
+    seen = []
+    motion = rig.ctrl._motion
+
+    def recorded(*args):
+        m = motion(*args)
+        seen.append((m.q_next.copy(), m.dq.copy(), m.at_limit, m.dq_abs_max))
+        return m
+
+    rig.ctrl._motion = recorded
+    T = ROBOT.fk(HOME)
+    T[:3, 3] += 0.2 * AXIS  # 80 mm behind the plate
+    rig.tick(target=(parse_pose(T[:3, 3], matrix_to_wxyz(T[:3, :3])), rig.t, "test"))
+    for _ in range(600):
+        rig.tick()
+    jog = parse_joint_jog({8: 1.5}, 12, 0.1)
+    for _ in range(1500):  # the tip's speed limit holds it to ~0.8 rad/s: ~1.9 s to the limit
+        rig.tick(joint_jog=(jog, rig.t, "test"))
+    for _ in range(100):
+        rig.tick()
+    limits = rig.ctrl._limits
+    for q_next, dq, at_limit, dq_abs_max in seen:
+        low = q_next <= limits.q_min + tick_motion.AT_LIMIT_EPS
+        high = q_next >= limits.q_max - tick_motion.AT_LIMIT_EPS
+        assert at_limit == bool(low.any() or high.any())
+        assert dq_abs_max == float(np.abs(dq).max())
+    statuses = rig.statuses[-len(seen) :]
+    assert any(Condition.NEAR_COLLISION in s.conditions for s in statuses)  # changed steps
+    assert any(a for _, _, a, _ in seen)  # and steps at the limit, kept
+    assert sum(Condition.NEAR_COLLISION not in s.conditions for s in statuses) > 500

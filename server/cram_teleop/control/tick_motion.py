@@ -179,9 +179,11 @@ def compiled_motion(mp: MotionPlan, s: TickState, space: SpaceGuard | None) -> M
     )
     s.damper_limited = s.collision_stop = False
     if space is not None:
-        q_next, dq_out = _space_step(mp, s, space, q_next, dq_out, lo, hi, J)
-        at_limit = _at_limit(q_next, mp.limits)
-        dq_abs_max = float(np.max(np.abs(dq_out)))
+        q_space, dq_space = _space_step(mp, s, space, q_next, dq_out, lo, hi, J)
+        if q_space is not q_next or dq_space is not dq_out:  # changed (else: the same arrays)
+            q_next, dq_out = q_space, dq_space
+            at_limit = _at_limit(q_next, mp.limits)
+            dq_abs_max = float(np.max(np.abs(dq_out)))
     return Motion(T, J, q_next, dq_out, lam, err_p, err_r, harmonic, at_limit, wxyz, dq_abs_max)
 
 
