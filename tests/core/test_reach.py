@@ -12,7 +12,14 @@ import pytest
 from cram_teleop.core import collision
 from cram_teleop.core._reach import LEVER_SLACK_M, joint_levers
 from cram_teleop.core.collision import CollisionChecker
-from cram_teleop.core.damper import damper_bounds, damper_rows, met_by_reach, satisfied
+from cram_teleop.core.damper import (
+    REACH_ROUNDING,
+    damper_bounds,
+    damper_rows,
+    met_by_reach,
+    met_within_rows,
+    satisfied,
+)
 from cram_teleop.core.robot import load_robot
 
 BAY_URDF = collision.default_environments_dir() / "wing_bay.urdf"
@@ -114,6 +121,28 @@ def test_met_by_reach_is_reach_within_minus_b():
     # a pair below d_s must move apart (b > 0): no bound of |g . dq| shows that
     assert not met_by_reach(np.array([1e-6]), np.array([0.0]))
     assert met_by_reach(np.zeros(0), np.zeros(0))  # no rows
+
+
+def test_met_within_rows_is_met_by_reach_of_the_damper_bounds():
+    """The guard's float form against its definition, on random pairs and on reaches at
+    the boundary -b / (1 + REACH_ROUNDING) of the NumPy bounds and one ulp either side:
+    the same outcome everywhere (so the same bounds, to the last bit, at the boundary)."""
+    rng = np.random.default_rng(11)
+    boundary = 0
+    for trial in range(3000):
+        m = int(rng.integers(0, 6))
+        d = rng.uniform(-0.01, D_I, size=m)  # below d_s (b > 0) too
+        b = damper_bounds(d, D_I, D_S, XI, DT)
+        reach = np.abs(rng.normal(size=m)) * 10 ** rng.uniform(-7, -3)
+        if m and trial % 2:  # one pair exactly at the boundary, or an ulp beside it
+            k = int(rng.integers(m))
+            at = -b[k] / (1.0 + REACH_ROUNDING)
+            reach[k] = np.nextafter(at, (-np.inf, at, np.inf)[trial % 3]) if at > 0 else 0.0
+            reach[np.arange(m) != k] = 0.0
+            boundary += 1
+        expected = met_by_reach(b, reach)
+        assert met_within_rows(d, reach, D_I, D_S, XI, DT) is expected, (d, reach)
+    assert boundary > 1000
 
 
 def test_a_prismatic_joint_after_a_revolute_one_has_no_levers():

@@ -38,9 +38,8 @@ from cram_teleop.core.collision import CollisionChecker, NearPairs
 from cram_teleop.core.damper import (
     Projection,
     clearance_null_step,
-    damper_bounds,
     damper_rows,
-    met_by_reach,
+    met_within_rows,
     project_step,
     satisfied,
     scale_step,
@@ -204,13 +203,14 @@ class SpaceGuard:
     def _met(self, q: np.ndarray, dq: np.ndarray, dt: float, distances) -> bool:
         """Whether `dq` meets every damper row, shown without the rows' gradients: the
         step's first-order motion of each near pair's points (`near_reach`) is within what
-        its row allows (`core.damper.met_by_reach`). Then the rows would be met and the
-        step kept as it is; False: not shown (the rows are built and tested)."""
+        its row allows (`core.damper.met_by_reach`, in floats: `met_within_rows`). Then the
+        rows would be met and the step kept as it is; False: not shown (the rows are built
+        and tested)."""
         d_i, d_s, xi = distances
         near = self.checker.near_reach(q, dq, d_i)
         if near is None:
             return False
-        return met_by_reach(damper_bounds(near[0], d_i, d_s, xi, dt), near[1])
+        return met_within_rows(near[0], near[1], d_i, d_s, xi, dt)
 
     def _project(self, robot, limits, q, dq, dt, box, J, speeds, rows) -> np.ndarray | None:
         """The nearest step to `dq` meeting the rows (problem (2) of `core.damper`), within

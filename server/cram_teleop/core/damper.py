@@ -66,6 +66,7 @@ __all__ = [
     "damper_bounds",
     "damper_rows",
     "met_by_reach",
+    "met_within_rows",
     "project_step",
     "satisfied",
     "scale_step",
@@ -143,6 +144,25 @@ def met_by_reach(b: np.ndarray, reach_m: np.ndarray) -> bool:
     grow = 1.0 + REACH_ROUNDING  # (a handful of pairs: floats, not NumPy's dispatch)
     pairs = zip(np.ravel(reach_m).tolist(), np.ravel(b).tolist(), strict=True)
     return all(r * grow <= -bk for r, bk in pairs)
+
+
+def met_within_rows(
+    distances_m: np.ndarray,
+    reach_m: np.ndarray,
+    influence_m: float,
+    security_m: float,
+    gain_m_per_s: float,
+    dt: float,
+) -> bool:
+    """`met_by_reach(damper_bounds(distances_m, ...), reach_m)` in Python floats, the same
+    operations in the same order (the same bounds, bit for bit): the space guard's test of
+    a handful of pairs per tick, without NumPy's per-call dispatch."""
+    neg, span = -gain_m_per_s * dt, influence_m - security_m
+    grow = 1.0 + REACH_ROUNDING
+    for d, r in zip(distances_m.tolist(), reach_m.tolist(), strict=True):
+        if not r * grow <= -(neg * (d - security_m) / span):
+            return False
+    return True
 
 
 def satisfied(rows: DamperRows, dq: np.ndarray, tol_m: float = 0.0) -> bool:
