@@ -41,7 +41,8 @@ from cram_teleop.control.controller import (
     MeasuredState,
     TickInputs,
 )
-from cram_teleop.core import _kernels, _tick
+from cram_teleop.core import _kernels, _tick, description
+from cram_teleop.core.collision import CollisionChecker, parse_environment
 from cram_teleop.core.inputs import JointJog, TwistJog, parse_pose
 from cram_teleop.core.robot import load_robot
 from cram_teleop.core.transforms import matrix_to_wxyz
@@ -95,10 +96,13 @@ class Pair:
     """A compiled and a reference controller, fed the same inputs; an ideal drive follows
     the compiled one's commands (both read the same measured state)."""
 
-    def __init__(self, config: ControllerConfig = CONFIG, q0: np.ndarray = Q0, synced=True):
+    def __init__(
+        self, config: ControllerConfig = CONFIG, q0: np.ndarray = Q0, synced=True, env=None
+    ):
         self.synced = synced
-        self.c = Controller(ROBOT, config, q0, compiled=True)
-        self.r = Controller(ROBOT, config, q0, compiled=False)
+        checkers = [None if env is None else CollisionChecker(ROBOT, env) for _ in range(2)]
+        self.c = Controller(ROBOT, config, q0, compiled=True, checker=checkers[0])
+        self.r = Controller(ROBOT, config, q0, compiled=False, checker=checkers[1])
         self.t, self.seq, self.q, self.k = 0.0, 0, q0.copy(), 0
         self.silent = 0
         self.enabled = False
@@ -302,6 +306,52 @@ def test_the_compiled_tick_matches_the_reference_over_a_recorded_session(name):
         ]
         assert_ticks_agree(rec.tick, *out)
     assert len(recording.ticks) > 0
+
+
+HOME = np.array([0.65, 0.51, -0.54, -0.3, 0.67, -0.84, 0.74, -0.89, 0.01, -0.54, -0.3, 0.34])
+
+
+def _bay_and_wall() -> str:
+    """The sample wing bay with a 300 x 300 x 20 mm plate across the tip's axis at HOME,
+    its face 100 mm in front of the tip (80 mm from the tip sphere)."""
+    T = ROBOT.fk(HOME)
+    xyz = " ".join(f"{v:.9f}" for v in T[:3, 3] + 0.11 * T[:3, 2])
+    rpy = " ".join(f"{v:.9f}" for v in pin.rpy.matrixToRpy(T[:3, :3]))
+    wall = (
+        '  <link name="wall"><collision><geometry><box size="0.3 0.3 0.02"/></geometry>'
+        "</collision></link>\n"
+        '  <joint name="wall_j" type="fixed"><parent link="wing_bay_base"/>'
+        f'<child link="wall"/><origin xyz="{xyz}" rpy="{rpy}"/></joint>\n'
+    )
+    bay = (description.robot_description_dir() / "environments" / "wing_bay.urdf").read_text()
+    head, tail = bay.rsplit("</robot>", 1)
+    return head + wall + "</robot>" + tail
+
+
+def test_the_compiled_tick_matches_the_reference_in_an_environment():
+    """With the bay and a wall, the space guard (Python, shared by both) on the compiled and
+    on the reference motion, from the same state every tick: a target behind the wall (the
+    damper binds), twist and joint jogs into it, free ticks; commands, codes and conditions
+    (NEAR_COLLISION, COLLISION_STOP) agree to TOL on every tick."""
+    pair = Pair(q0=HOME, env=parse_environment(_bay_and_wall()))
+    pair.settle()
+    T = ROBOT.fk(pair.q)
+    behind = T[:3, 3] + 0.2 * T[:3, 2]  # beyond the plate
+    pair.tick(target=(parse_pose(behind, matrix_to_wxyz(T[:3, :3])), pair.t, "test"))
+    limited = 0
+    for _ in range(400):
+        pair.tick()
+        limited += pair.c._s.damper_limited
+    into = TwistJog(T[:3, 2] * 0.1, np.zeros(3), "base", 0.1)
+    for _ in range(300):
+        pair.tick(twist=(into, pair.t, "test"))
+        limited += pair.c._s.damper_limited
+    for _ in range(300):
+        pair.tick(joint_jog=(JointJog(np.full(N, 0.3), 0.1), pair.t, "test"))
+        limited += pair.c._s.damper_limited
+    for _ in range(100):
+        pair.tick()
+    assert limited > 50  # the damper acted: the comparison covered its projection and jogs
 
 
 def test_the_pair_compares_the_two_implementations():
