@@ -6,6 +6,7 @@ import json
 import socket
 import threading
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -13,7 +14,14 @@ import zenoh
 
 from cram_teleop.adapters import bus as busmod
 from cram_teleop.adapters import wire
-from cram_teleop.adapters.bus import BusError, JointBus, build_config, keys, open_session
+from cram_teleop.adapters.bus import (
+    BusError,
+    JointBus,
+    build_config,
+    keys,
+    open_session,
+    sample_source,
+)
 from cram_teleop.adapters.wire import Flags
 from cram_teleop.errors import InvalidInput
 
@@ -344,3 +352,19 @@ def test_listen_port_taken_fails_clearly():
         taken = f"tcp/127.0.0.1:{s.getsockname()[1]}"
         with pytest.raises(BusError, match="cannot open"):
             open_session("peer", [taken], [])
+
+
+def _sample(zid, eid):
+    """What `sample_source` reads of a Zenoh sample (its source_info's source_id)."""
+    source_id = None if zid is None else SimpleNamespace(zid=zid, eid=eid)
+    return SimpleNamespace(source_info=SimpleNamespace(source_id=source_id))
+
+
+def test_sample_source_names_each_publisher_by_its_zenoh_id_and_entity_id():
+    """The name is "<zid>/<eid>" every time (the second time from the kept names), one per
+    (zid, eid); a sample without an id has no source."""
+    names = {(z, e): sample_source(_sample(z, e)) for z in ("a1b2", "c3d4") for e in (1, 2)}
+    assert names == {(z, e): f"{z}/{e}" for z in ("a1b2", "c3d4") for e in (1, 2)}
+    assert all(sample_source(_sample(z, e)) == n for (z, e), n in names.items())
+    assert sample_source(_sample(None, None)) is None
+    assert sample_source(SimpleNamespace(source_info=None)) is None

@@ -200,3 +200,60 @@ def test_encode_rejects_what_does_not_fit(kwargs, field):
     with pytest.raises(WireError) as info:
         wire.encode_command(**args)
     assert info.value.field == field
+
+
+# --- decode_state's way for well-formed states --------------------------------------------
+
+
+@given(
+    n=st.integers(1, 16).flatmap(lambda n: st.tuples(vectors(n), vectors(n))),
+    seq=U32,
+    flags=st.integers(0, 2**32 - 1),
+    stamp=U64,
+    last=U32,
+)
+def test_decode_state_gives_what_the_documented_layout_holds(n, seq, flags, stamp, last):
+    """A state of `expected_n` joints takes `decode_state`'s own way (no `JointState` checks):
+    the same fields as the layout packed by `struct`, read-only float64 views, typed flags."""
+    q, dq = n
+    payload = reference_state(seq, flags, stamp, q, dq, last)
+    msg = wire.decode_state(payload, len(q))
+    assert type(msg) is JointState and isinstance(msg.flags, Flags)
+    assert (msg.seq, int(msg.flags), msg.stamp_ns, msg.last_command_seq) == (
+        seq,
+        flags,
+        stamp,
+        last,
+    )
+    assert msg.position.tobytes() == np.asarray(q, "<f8").tobytes()  # every bit, NaNs too
+    assert msg.velocity.tobytes() == np.asarray(dq, "<f8").tobytes()
+    for a in (msg.position, msg.velocity):
+        assert a.dtype == np.float64 and a.shape == (len(q),) and not a.flags.writeable
+    other = wire.decode(bytearray(payload), len(q))  # a bytearray: decode's own way
+    assert (other.seq, other.flags, other.stamp_ns, other.last_command_seq) == (
+        msg.seq,
+        msg.flags,
+        msg.stamp_ns,
+        msg.last_command_seq,
+    )
+    assert other.position.tobytes() + other.velocity.tobytes() == payload[24:-4]
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        patched(GOOD_STATE, 0, "<4s", b"CRAN"),
+        patched(GOOD_STATE, 4, "<B", 2),
+        patched(GOOD_STATE, 5, "<B", 1),  # a command's kind at a state's length
+        patched(GOOD_STATE, 5, "<B", 9),
+        patched(GOOD_STATE, 6, "<H", 11),
+        GOOD_STATE[:-1],
+        GOOD_STATE + b"\0",
+    ],
+)
+def test_decode_state_names_each_malformation_as_decode_does(payload):
+    with pytest.raises(WireError) as general:
+        wire.decode(payload, expected_n=N)
+    with pytest.raises(WireError) as state:
+        wire.decode_state(payload, N)
+    assert state.value.field == general.value.field

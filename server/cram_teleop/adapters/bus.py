@@ -203,9 +203,22 @@ def sample_source(sample: zenoh.Sample) -> str | None:
     `JointBus.publish_state` does); it is not authenticated.
     """
     info = sample.source_info
-    if info is None or info.source_id is None:
+    if info is None:
         return None
-    return f"{info.source_id.zid}/{info.source_id.eid}"
+    sid = info.source_id
+    if sid is None:
+        return None
+    key = (sid.zid, sid.eid)  # a ZenohId hashes by value (its EntityGlobalId does not)
+    name = _SOURCE_NAMES.get(key)
+    if name is None:
+        name = f"{key[0]}/{key[1]}"
+        if len(_SOURCE_NAMES) < _SOURCE_NAMES_CACHED:
+            _SOURCE_NAMES[key] = name
+    return name
+
+
+_SOURCE_NAMES: dict[tuple, str] = {}
+_SOURCE_NAMES_CACHED = 256  # publishers whose id string is kept (formatting one costs ~1 µs)
 
 
 class _Counter:

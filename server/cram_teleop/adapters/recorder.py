@@ -74,9 +74,14 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from mcap.writer import CompressionType, Writer
+from mcap.writer import Writer
 
-from cram_teleop.adapters import recording_channels, recording_foxglove, recording_proto
+from cram_teleop.adapters import (
+    recording_channels,
+    recording_foxglove,
+    recording_proto,
+    recording_status,
+)
 from cram_teleop.adapters.recording_files import new_session_path, prune_recordings
 from cram_teleop.adapters.recording_format import (
     FORMAT,
@@ -95,6 +100,7 @@ from cram_teleop.adapters.recording_format import (
     tick_inputs_from_json,
     tick_inputs_to_json,
 )
+from cram_teleop.adapters.recording_mcap import MESSAGE_RECORD_BYTES, MessageAppender, new_writer
 from cram_teleop.adapters.recording_reader import (
     RecordedTick,
     Recording,
@@ -147,7 +153,6 @@ DEFAULT_MAX_FILE_CHUNKS = 4096
 the file is closed (it goes into the summary), and the writer closes a chunk at every flush
 (4 a second): about 8 MB an hour of one file. This many chunks (about 17 min, 2.5 MB of
 index) close the file whatever `max_file_bytes` allows."""
-_MESSAGE_RECORD_BYTES = 31  # an MCAP message record around its data: opcode, length, header
 
 
 # --- writing -------------------------------------------------------------------------------
@@ -238,8 +243,7 @@ class SessionRecorder:
         self._prev_status: Status | None = None
         self._tick_encoder = recording_channels.TickEncoder(len(controller.q), json_default)
         self._status_schema = recording_channels.status_schema(Status)
-        self._encode_status = recording_proto.compile_encoder(self._status_schema)
-        self._status_rows = recording_channels.status_row_keys(Status)
+        self._encode_status = recording_status.StatusEncoder(self._status_schema, Status)
         self._controller = controller
         self._robot = robot
         self._urdf = recording_foxglove.urdf_text(robot)  # attached to every file
@@ -301,15 +305,9 @@ class SessionRecorder:
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         self._file_chunks = self._open_chunk_bytes = 0
         self._prev_status = None  # a new file starts with a status
-        # format 3: zstd (the mcap library's own dependency) packs the doubles about a third
-        # smaller than LZ4, for about a microsecond more per tick (bench/bench_recorder.py)
-        compression = CompressionType.ZSTD if self._proto else CompressionType.LZ4
-        try:
-            import lz4.frame  # noqa: F401
-        except ImportError:
-            compression = CompressionType.ZSTD
-        self._writer = Writer(self._file, chunk_size=self._chunk_bytes, compression=compression)
+        self._writer = new_writer(self._file, self._chunk_bytes, protobuf=self._proto)
         self._writer.start(profile="", library="cram-teleop recorder")
+        self._add_message = MessageAppender(self._writer).add
         log_ns = self._log_ns(now)
         if self._urdf is not None:  # for Foxglove's 3D panel, with /tf
             self._writer.add_attachment(
@@ -468,9 +466,10 @@ class SessionRecorder:
             data = json.dumps(
                 msg, separators=(",", ":"), allow_nan=False, default=json_default
             ).encode()
-        self._writer.add_message(self._channels[key], log_ns, data, log_ns, seq)
-        self._last_ns = max(self._last_ns, log_ns)
-        self._open_chunk_bytes += _MESSAGE_RECORD_BYTES + len(data)
+        self._add_message(self._channels[key], log_ns, data, seq)
+        if log_ns > self._last_ns:
+            self._last_ns = log_ns
+        self._open_chunk_bytes += MESSAGE_RECORD_BYTES + len(data)
         if self._open_chunk_bytes > self._chunk_bytes:  # the writer has just closed the chunk
             self._file_chunks += 1
             self._open_chunk_bytes = 0
@@ -508,9 +507,7 @@ class SessionRecorder:
         if self._proto:
             self._write("tick", ns, k, self._tick_encoder.encode(k, status.time, cmd, inputs))
             if self._status_due(status):
-                d = recording_channels.status_to_proto(status_to_json(status), self._status_rows)
-                data = self._encode_status(d)
-                self._write("status", ns, k, data)
+                self._write("status", ns, k, self._encode_status(status))
             # the 3D panel's link poses: 50 Hz at 500 Hz while moving, 1 Hz at rest
             if k % self._status_every == 0 and self._tf.due(k, cmd.position, status.target):
                 self._write("tf", ns, k, self._tf.encode(ns, cmd.position, status))

@@ -169,7 +169,13 @@ def status_schema(cls: type = Status) -> Schema:
 # --- the tick: the fast path ---------------------------------------------------------------
 
 
+_F8 = np.dtype("<f8")
+
+
 def _f8(a) -> bytes:
+    """The little-endian doubles of `a` (`tobytes` alone when `a` is already of them)."""
+    if type(a) is np.ndarray and a.dtype is _F8:  # numpy's built-in dtypes are singletons
+        return a.tobytes()
     return np.ascontiguousarray(a, dtype="<f8").tobytes()
 
 
@@ -189,6 +195,7 @@ class TickEncoder:
         self._json_default = json_default
         vec = varint(8 * n)
         self._n = n
+        self._shape = (n,)
         inner_cmd = 2 * (1 + len(vec) + 8 * n) + 4
         self._cmd_head = tag(3, 2) + varint(inner_cmd) + tag(1, 2) + vec
         self._cmd_vel = tag(2, 2) + vec
@@ -206,19 +213,36 @@ class TickEncoder:
 
     def encode(self, tick: int, now: float, cmd: Command, inputs: TickInputs) -> bytes:
         """The `/cram/tick` message of one tick (`tick`, its time `now` [s])."""
-        if cmd.position.shape != (self._n,) or cmd.velocity.shape != (self._n,):
-            raise ProtoError(f"command of {cmd.position.shape} joints, expected {self._n}")
-        parts = [
-            self._head.pack(0x09, tick, 0x11, now),
-            self._cmd_head,
-            _f8(cmd.position),
-            self._cmd_vel,
-            _f8(cmd.velocity),
-            self._flags[bool(cmd.enabled), bool(cmd.stop_latched)],
-        ]
+        position, velocity, shape = cmd.position, cmd.velocity, self._shape
+        if position.shape != shape or velocity.shape != shape:
+            raise ProtoError(f"command of {position.shape} joints, expected {self._n}")
+        head = self._head.pack(0x09, tick, 0x11, now)
+        flags = self._flags[bool(cmd.enabled), bool(cmd.stop_latched)]
         m = inputs.measured
+        rare = (
+            inputs.target is not None
+            or inputs.twist is not None
+            or inputs.joint_jog is not None
+            or inputs.events
+        )
+        if m is not None and not rare and m.position.shape == shape:  # the loop's every tick
+            return b"".join(
+                (
+                    head,
+                    self._cmd_head,
+                    _f8(position),
+                    self._cmd_vel,
+                    _f8(velocity),
+                    flags,
+                    self._meas_head,
+                    _f8(m.position),
+                    self._meas_tail.pack(0x11, m.seq, 0x19, m.received_at, 0x21, m.flags),
+                    self._alive[inputs.drive_alive],
+                )
+            )
+        parts = [head, self._cmd_head, _f8(position), self._cmd_vel, _f8(velocity), flags]
         if m is not None:
-            if m.position.shape == (self._n,):
+            if m.position.shape == shape:
                 parts += (
                     self._meas_head,
                     _f8(m.position),

@@ -96,6 +96,7 @@ def frame_transforms_schema() -> Schema:
 _POSE = struct.Struct("<BBBdBdBdBBBdBdBdBd")
 _POSE_HEAD = (tag(4, 2)[0], 27, 0x09)
 _POSE_BYTES = _POSE.size  # 67
+_POSE_DOUBLES = (3, 12, 21, 32, 41, 50, 59)  # where x y z qx qy qz w start in `_POSE`
 _TRANSFORM = tag(1, 2)  # FrameTransforms.transforms
 
 
@@ -129,6 +130,7 @@ class FrameTransformsEncoder:
             for (p, c), t, r in zip(constant, constant_p, constant_wxyz, strict=True)
         ]
         self._heads: dict[int, tuple[list[bytes], list[bytes]]] = {}
+        self._layouts: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, int]] = {}
         self._n = len(self._edge_names)
 
     def _heads_for(self, ts_len: int) -> tuple[list[bytes], list[bytes]]:
@@ -140,27 +142,54 @@ class FrameTransformsEncoder:
             heads = self._heads[ts_len] = (edges, const)
         return heads
 
+    def _layout(self, ts_len: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """(the message with zero doubles and timestamps, the byte indices of its
+        timestamps, of its doubles (x y z qx qy qz w per edge), how many timestamps) when the
+        timestamp field is `ts_len` bytes: every other byte is the same in every message."""
+        layout = self._layouts.get(ts_len)
+        if layout is not None:
+            return layout
+        heads, const_heads = self._heads_for(ts_len)
+        blank_ts, blank_pose = bytes(ts_len), _pose_bytes((0.0,) * 3, (0.0,) * 4)
+        parts: list[bytes] = []
+        ts_at, doubles_at = [], []
+        at = 0
+        for head, names in zip(heads, self._edge_names, strict=True):
+            ts_at.append(at + len(head))
+            at += len(head) + ts_len + len(names)
+            doubles_at.append([at + k for k in _POSE_DOUBLES])
+            at += _POSE_BYTES
+            parts += (head, blank_ts, names, blank_pose)
+        for head, body in zip(const_heads, self._constant, strict=True):
+            ts_at.append(at + len(head))
+            at += len(head) + ts_len + len(body)
+            parts += (head, blank_ts, body)
+        ts_idx = (np.array(ts_at, dtype=np.intp)[:, None] + np.arange(ts_len)).ravel()
+        d_idx = np.array(doubles_at, dtype=np.intp).reshape(-1, 1) + np.arange(8)
+        template = np.frombuffer(b"".join(parts), dtype=np.uint8)
+        layout = self._layouts[ts_len] = (template, ts_idx, d_idx.ravel(), len(ts_at))
+        return layout
+
     def encode(self, stamp_ns: int, p: np.ndarray, wxyz: np.ndarray) -> bytes:
         """The message at time `stamp_ns` [ns since the epoch] of the edges' transforms:
-        translations `p` (n, 3) [m] and rotations `wxyz` (n, 4)."""
+        translations `p` (n, 3) [m] and rotations `wxyz` (n, 4).
+
+        The bytes of a message with the same timestamp length differ only in the
+        timestamps and the doubles: they are written into the template (`_layout`) in two
+        indexed assignments."""
         sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
         inner = (tag(1, 0) + varint(sec) if sec else b"") + (
             tag(2, 0) + varint(nsec) if nsec else b""
         )
         ts = tag(1, 2) + varint(len(inner)) + inner
-        heads, const_heads = self._heads_for(len(ts))
-        values = np.concatenate((p, wxyz[:, 1:], wxyz[:, :1]), axis=1).tolist()  # x y z w
-        pack, h4, h5 = _POSE.pack, _POSE_HEAD, tag(5, 2)[0]
-        parts = []
-        for k in range(self._n):
-            x, y, z, qx, qy, qz, w = values[k]
-            parts += (heads[k], ts, self._edge_names[k])
-            parts.append(
-                pack(*h4, x, 0x11, y, 0x19, z, h5, 36, 0x09, qx, 0x11, qy, 0x19, qz, 0x21, w)
-            )
-        for head, body in zip(const_heads, self._constant, strict=True):
-            parts += (head, ts, body)
-        return b"".join(parts)
+        template, ts_idx, d_idx, stamps = self._layout(len(ts))
+        buf = template.copy()
+        if stamps:
+            buf[ts_idx] = np.frombuffer(ts * stamps, dtype=np.uint8)
+        if self._n:
+            values = np.concatenate((p, wxyz[:, 1:], wxyz[:, :1]), axis=1, dtype="<f8")
+            buf[d_idx] = values.view(np.uint8).ravel()  # x y z qx qy qz w, 8 bytes each
+        return buf.tobytes()
 
 
 def urdf_text(robot: dict) -> bytes | None:

@@ -314,8 +314,43 @@ def decode_command(payload: bytes, expected_n: int | None = None) -> JointComman
     return msg
 
 
+_FLAGS: dict[int, Flags] = {}
+_FLAGS_CACHED = 64  # distinct flags words kept (a drive sends a handful)
+_new_object = object.__new__
+_set_slot = object.__setattr__
+
+
+def _flags(word: int) -> Flags:
+    """`Flags(word)`, looked up after the first time (an IntFlag call costs about 1 µs)."""
+    flags = _FLAGS.get(word)
+    if flags is None:
+        flags = Flags(word)
+        if len(_FLAGS) < _FLAGS_CACHED:
+            _FLAGS[word] = flags
+    return flags
+
+
 def decode_state(payload: bytes, expected_n: int | None = None) -> JointState:
-    """`decode`, and require a state (raises `WireError` on "kind" for a command)."""
+    """`decode`, and require a state (raises `WireError` on "kind" for a command).
+
+    A well-formed state of `expected_n` joints (every check of `decode` passed: magic,
+    version, kind, n, length) is built without `JointState`'s own checks, which it meets by
+    construction (read-only float64 views of `payload`, of one length); anything else goes
+    through `decode` and its errors.
+    """
+    size = HEADER.size + 16 * expected_n + 4 if expected_n is not None else -1  # state_size
+    if type(payload) is bytes and len(payload) == size:
+        magic, version, kind, n, seq, flags, stamp_ns = HEADER.unpack_from(payload)
+        if magic == MAGIC and version == VERSION and kind == STATE and n == expected_n:
+            values = np.frombuffer(payload, dtype=_F64, count=2 * n, offset=HEADER.size)
+            state = _new_object(JointState)
+            _set_slot(state, "seq", seq)
+            _set_slot(state, "flags", _flags(flags))
+            _set_slot(state, "stamp_ns", stamp_ns)
+            _set_slot(state, "position", values[:n])
+            _set_slot(state, "velocity", values[n:])
+            _set_slot(state, "last_command_seq", _U32.unpack_from(payload, size - 4)[0])
+            return state
     msg = decode(payload, expected_n)
     if not isinstance(msg, JointState):
         raise WireError("kind", f"expected {STATE} (state), got {COMMAND} (command)")

@@ -27,6 +27,7 @@ threads); time is passed in.
 from __future__ import annotations
 
 import math
+import operator
 import threading
 from dataclasses import dataclass, field
 from enum import Enum
@@ -40,6 +41,7 @@ STATE_TOL_PRISMATIC_M = 0.005
 RESTART_SILENCE_FACTOR = 2.0
 """A new state stream is accepted after this many drive timeouts of silence of the old one."""
 _SEQ_MODULUS = 1 << 32
+_F64 = np.dtype(np.float64)
 
 
 class DriveFaultKind(str, Enum):
@@ -127,6 +129,7 @@ class DriveStateGuard:
 
     def __init__(self, q_min: np.ndarray, q_max: np.ndarray, is_revolute: np.ndarray) -> None:
         self.q_min, self.q_max = state_bounds(q_min, q_max, is_revolute)
+        self._lo, self._hi = self.q_min.tolist(), self.q_max.tolist()  # for `_plainly_good`
         self._lock = threading.Lock()
         self._counts = {k.value: 0 for k in DriveFaultKind}
         self._last_seq: int | None = None
@@ -156,7 +159,11 @@ class DriveStateGuard:
             now: reception time, on the controller's clock [s].
             drive_timeout_s: the controller's drive timeout [s] (sets the restart silence).
         """
-        bad = state_fault(position, velocity, self.q_min, self.q_max)
+        bad = (
+            None
+            if self._plainly_good(position, velocity)
+            else state_fault(position, velocity, self.q_min, self.q_max)
+        )
         with self._lock:
             new_stream = now - self._last_at >= RESTART_SILENCE_FACTOR * drive_timeout_s
             if bad is None and not new_stream:
@@ -179,6 +186,26 @@ class DriveStateGuard:
             self._counts[kind.value] += 1
             self._report = DriveFaultReport(kind, reason, dict(self._counts))
             return self._report
+
+    def _plainly_good(self, position, velocity) -> bool:
+        """True only for values `state_fault` finds nothing wrong with (False says nothing):
+        float64 arrays of the right shape, every position within [q_min, q_max] (a NaN
+        compares False) and the velocities' sum finite (a NaN or infinity makes it NaN or
+        infinite; finite values that overflow it leave the verdict to `state_fault`). In
+        Python floats: a dozen numpy calls on 12 values cost about ten times more."""
+        if type(position) is not np.ndarray or position.dtype != _F64:
+            return False
+        p = position.tolist()
+        if len(p) != len(self._lo) or position.ndim != 1:
+            return False
+        if velocity is not None and (
+            type(velocity) is not np.ndarray
+            or velocity.dtype != _F64
+            or velocity.shape != position.shape
+            or not math.isfinite(sum(velocity.tolist()))
+        ):
+            return False
+        return all(map(operator.le, self._lo, p)) and all(map(operator.le, p, self._hi))
 
     def take_report(self) -> DriveFaultReport | None:
         """The newest rejection since the last call (None if there was none)."""

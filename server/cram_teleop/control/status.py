@@ -373,6 +373,12 @@ def _paths(cls: type) -> tuple[tuple[str, tuple[str, ...]], ...]:
     return tuple(out)
 
 
+def status_paths(cls: type = Status) -> tuple[tuple[str, tuple[str, ...]], ...]:
+    """(attribute, JSON key path) of every field of `cls`, in order: what `Status.to_json`
+    walks (a path of two keys is a key of a nested object)."""
+    return _paths(cls)
+
+
 _PLAIN_JSON = (int, float, str, bool)
 
 
@@ -461,6 +467,7 @@ __all__ = [
     "classify",
     "json_schema_of",
     "status_json_schema",
+    "status_paths",
     "status_wire",
     "wire",
 ]
