@@ -240,7 +240,7 @@ class SessionRecorder:
         self._last_q = None  # the newest command's position (n,)
         self._proto = encoding == "protobuf"
         self._status_every = int(status_every) if self._proto else 1
-        self._prev_status: Status | None = None
+        self._prev_key: tuple | None = None  # status_change_key of the tick before
         self._tick_encoder = recording_channels.TickEncoder(len(controller.q), json_default)
         self._status_schema = recording_channels.status_schema(Status)
         self._encode_status = recording_status.StatusEncoder(self._status_schema, Status)
@@ -304,7 +304,7 @@ class SessionRecorder:
         self._prune()
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         self._file_chunks = self._open_chunk_bytes = 0
-        self._prev_status = None  # a new file starts with a status
+        self._prev_key = None  # a new file starts with a status
         self._writer = new_writer(self._file, self._chunk_bytes, protobuf=self._proto)
         self._writer.start(profile="", library="cram-teleop recorder")
         self._add_message = MessageAppender(self._writer).add
@@ -482,6 +482,34 @@ class SessionRecorder:
             self._open_chunk_bytes = 0
 
     def _write_item(self, item: tuple) -> None:
+        if item[0] != "tick":
+            self._write_rare(item)
+            return
+        _, cmd, status, inputs = item
+        ns = self._log_ns(status.time)
+        k = status.tick
+        if self._proto:
+            self._write("tick", ns, k, self._tick_encoder.encode(k, status.time, cmd, inputs))
+            if self._status_due(status):
+                self._write("status", ns, k, self._encode_status(status))
+            # the 3D panel's link poses: 50 Hz at 500 Hz while moving, 1 Hz at rest
+            if k % self._status_every == 0 and self._tf.due(k, cmd.position, status.target):
+                self._write("tf", ns, k, self._tf.encode(ns, cmd.position, status))
+        else:
+            msg = {
+                "tick": k,
+                "now": status.time,
+                "inputs": tick_inputs_to_json(inputs),
+                "command": command_to_json(cmd),
+            }
+            self._write("tick", ns, k, msg)
+            self._write("status", ns, k, status_to_json(status))
+        self.written_ticks += 1
+        self._last_tick = k
+        self._last_q = cmd.position
+
+    def _write_rare(self, item: tuple) -> None:
+        """A configuration, environment or event item of the queue."""
         if item[0] == "config":
             _, status, config = item
             msg = {
@@ -497,33 +525,8 @@ class SessionRecorder:
             self._last_environment = (status.environment_version, environment)
             self._write_environment(self._log_ns(status.time), status.tick)
             return
-        if item[0] == "event":
-            t = item[1]
-            self._write("event", self._log_ns(t.time), t.tick, finite_json(t.to_json()))
-            return
-        _, cmd, status, inputs = item
-        ns = self._log_ns(status.time)
-        k = status.tick
-        if self._proto:
-            self._write("tick", ns, k, self._tick_encoder.encode(k, status.time, cmd, inputs))
-            if self._status_due(status):
-                self._write("status", ns, k, self._encode_status(status))
-            # the 3D panel's link poses: 50 Hz at 500 Hz while moving, 1 Hz at rest
-            if k % self._status_every == 0 and self._tf.due(k, cmd.position, status.target):
-                self._write("tf", ns, k, self._tf.encode(ns, cmd.position, status))
-            self._prev_status = status
-        else:
-            msg = {
-                "tick": k,
-                "now": status.time,
-                "inputs": tick_inputs_to_json(inputs),
-                "command": command_to_json(cmd),
-            }
-            self._write("tick", ns, k, msg)
-            self._write("status", ns, k, status_to_json(status))
-        self.written_ticks += 1
-        self._last_tick = k
-        self._last_q = cmd.position
+        t = item[1]  # an event
+        self._write("event", self._log_ns(t.time), t.tick, finite_json(t.to_json()))
 
     def _write_environment(self, log_ns: int, tick: int) -> None:
         """`/cram/environment`: the environment in force (its URDF: what rebuilds it)."""
@@ -537,18 +540,12 @@ class SessionRecorder:
         self._write("environment", log_ns, tick, msg)
 
     def _status_due(self, status: Status) -> bool:
-        """Format 3: every `status_every` ticks, the first of a file, and every change."""
-        p = self._prev_status
-        return (
-            status.tick % self._status_every == 0
-            or p is None
-            or p.code is not status.code
-            or p.activity is not status.activity
-            or p.mode is not status.mode
-            or (p.enabled, p.stop_latched, p.drive_connected, p.config_version)
-            != (status.enabled, status.stop_latched, status.drive_connected, status.config_version)
-            or p.conditions != status.conditions
-        )
+        """Format 3: every `status_every` ticks, the first of a file, and every change of
+        `recording_channels.status_change_key` (kept for the next tick)."""
+        key = recording_channels.status_change_key(status)
+        changed = key != self._prev_key  # enum members compare by identity first
+        self._prev_key = key
+        return changed or status.tick % self._status_every == 0
 
     def _write_stats(self, final: bool = False) -> None:
         msg = {

@@ -12,6 +12,7 @@ and 2, which replay and the research tools read.
 from __future__ import annotations
 
 import json
+import operator
 import struct
 import typing
 from collections.abc import Callable
@@ -35,6 +36,7 @@ from cram_teleop.control.status import Shape, Status, status_wire
 
 __all__ = [
     "TickEncoder",
+    "status_change_key",
     "status_from_proto",
     "status_row_keys",
     "status_schema",
@@ -323,6 +325,19 @@ def tick_from_proto(d: dict) -> dict:
         "events": events,
     }
     return {"tick": d["tick"], "now": d["now"], "inputs": inputs, "command": d["command"]}
+
+
+status_change_key = operator.attrgetter(
+    "code",
+    "activity",
+    "mode",
+    "conditions",
+    "enabled",
+    "stop_latched",
+    "drive_connected",
+    "config_version",
+)
+"""What of a status format 3 writes a status at every change of (a tuple of them)."""
 
 
 def _list_of_lists(fields) -> dict[str, Any]:
