@@ -130,7 +130,7 @@ class FrameTransformsEncoder:
             for (p, c), t, r in zip(constant, constant_p, constant_wxyz, strict=True)
         ]
         self._heads: dict[int, tuple[list[bytes], list[bytes]]] = {}
-        self._layouts: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, int]] = {}
+        self._layouts: dict[int, tuple] = {}
         self._n = len(self._edge_names)
 
     def _heads_for(self, ts_len: int) -> tuple[list[bytes], list[bytes]]:
@@ -142,10 +142,11 @@ class FrameTransformsEncoder:
             heads = self._heads[ts_len] = (edges, const)
         return heads
 
-    def _layout(self, ts_len: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    def _layout(self, ts_len: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
         """(the message with zero doubles and timestamps, the byte indices of its
-        timestamps, of its doubles (x y z qx qy qz w per edge), how many timestamps) when the
-        timestamp field is `ts_len` bytes: every other byte is the same in every message."""
+        timestamps, of its translations (x y z per edge), of its rotations (w x y z per
+        edge), how many timestamps) when the timestamp field is `ts_len` bytes: every other
+        byte is the same in every message."""
         layout = self._layouts.get(ts_len)
         if layout is not None:
             return layout
@@ -165,31 +166,50 @@ class FrameTransformsEncoder:
             at += len(head) + ts_len + len(body)
             parts += (head, blank_ts, body)
         ts_idx = (np.array(ts_at, dtype=np.intp)[:, None] + np.arange(ts_len)).ravel()
-        d_idx = np.array(doubles_at, dtype=np.intp).reshape(-1, 1) + np.arange(8)
+        d = np.array(doubles_at, dtype=np.intp).reshape(-1, 7, 1) + np.arange(8)
+        p_idx = d[:, :3].ravel()  # x y z
+        wxyz_idx = d[:, [6, 3, 4, 5]].ravel()  # the message has x y z w
         template = np.frombuffer(b"".join(parts), dtype=np.uint8)
-        layout = self._layouts[ts_len] = (template, ts_idx, d_idx.ravel(), len(ts_at))
+        layout = self._layouts[ts_len] = (template, ts_idx, p_idx, wxyz_idx, len(ts_at))
         return layout
 
-    def encode(self, stamp_ns: int, p: np.ndarray, wxyz: np.ndarray) -> bytes:
+    def encode(
+        self,
+        stamp_ns: int,
+        p: np.ndarray,
+        wxyz: np.ndarray,
+        p_last: np.ndarray | None = None,
+        wxyz_last: np.ndarray | None = None,
+    ) -> bytes:
         """The message at time `stamp_ns` [ns since the epoch] of the edges' transforms:
-        translations `p` (n, 3) [m] and rotations `wxyz` (n, 4).
+        translations `p` (n, 3) [m] and rotations `wxyz` (n, 4); with `p_last` (3,) and
+        `wxyz_last` (4,), those of the last edge (`p` and `wxyz` then hold the others).
 
         The bytes of a message with the same timestamp length differ only in the
-        timestamps and the doubles: they are written into the template (`_layout`) in two
-        indexed assignments."""
+        timestamps and the doubles: they are written into the template (`_layout`) by
+        indexed assignments of their bytes."""
         sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
         inner = (tag(1, 0) + varint(sec) if sec else b"") + (
             tag(2, 0) + varint(nsec) if nsec else b""
         )
         ts = tag(1, 2) + varint(len(inner)) + inner
-        template, ts_idx, d_idx, stamps = self._layout(len(ts))
+        template, ts_idx, p_idx, wxyz_idx, stamps = self._layout(len(ts))
         buf = template.copy()
         if stamps:
             buf[ts_idx] = np.frombuffer(ts * stamps, dtype=np.uint8)
         if self._n:
-            values = np.concatenate((p, wxyz[:, 1:], wxyz[:, :1]), axis=1, dtype="<f8")
-            buf[d_idx] = values.view(np.uint8).ravel()  # x y z qx qy qz w, 8 bytes each
+            rows = len(p)
+            buf[p_idx[: 24 * rows]] = _bytes_of(p)
+            buf[wxyz_idx[: 32 * rows]] = _bytes_of(wxyz)
+            if p_last is not None:
+                buf[p_idx[24 * rows :]] = _bytes_of(p_last)
+                buf[wxyz_idx[32 * rows :]] = _bytes_of(wxyz_last)
         return buf.tobytes()
+
+
+def _bytes_of(a) -> np.ndarray:
+    """The bytes of `a`'s little-endian doubles, in C order, as a flat uint8 array."""
+    return np.ascontiguousarray(a, dtype="<f8").reshape(-1).view(np.uint8)
 
 
 def urdf_text(robot: dict) -> bytes | None:
@@ -278,6 +298,4 @@ class RobotTransforms:
         target = status.target
         if target is None:
             return self._without_target.encode(stamp_ns, p, wxyz)
-        p = np.vstack((p, target.position))
-        wxyz = np.vstack((wxyz, target.wxyz))
-        return self._with_target.encode(stamp_ns, p, wxyz)
+        return self._with_target.encode(stamp_ns, p, wxyz, target.position, target.wxyz)
