@@ -12,8 +12,13 @@ import pytest
 from mcap.reader import make_reader
 from tests.adapters.test_recorder import ROBOT, TARGET_TICK, _protobuf_class, record_session
 
+from cram_teleop.adapters import recording_proto as proto
 from cram_teleop.adapters.recorder import iter_messages, read_recording
-from cram_teleop.adapters.recording_foxglove import TF_RESOLUTION
+from cram_teleop.adapters.recording_foxglove import (
+    TF_RESOLUTION,
+    FrameTransformsEncoder,
+    frame_transforms_schema,
+)
 from cram_teleop.control.controller import Event, EventKind
 from cram_teleop.core import description
 
@@ -201,3 +206,40 @@ def test_a_json_recording_has_no_tf_and_readers_see_tf_decoded(tmp_path):
     assert len(tf) == 1 and len(tf[0]["transforms"]) == len(movable)
     (static,) = [m for topic, _, m in messages if topic == "/tf_static"]
     assert len(static["transforms"]) == len(fixed) + 1  # and ee
+
+
+@pytest.mark.parametrize("stamp_ns", [0, 7, 10**9, 1_700_000_000_123_456_789, 2**63 - 1])
+@pytest.mark.parametrize("split_last", [False, True])
+def test_frame_transforms_are_the_generic_encoding_of_their_fields(stamp_ns, split_last):
+    """`FrameTransformsEncoder`'s template bytes equal `recording_proto.encode` of the message
+    as a dict (an independent encoder of the same schema), every double's bits included
+    (NaN, -0.0), with the last edge given on its own or with the others; proto3: a zero
+    second or nanosecond count is absent."""
+    rng = np.random.default_rng(stamp_ns % 1000)
+    edges = [("base", "a"), ("a", "bb"), ("bb", "c" * 130)]  # a name past one varint byte
+    constant = [("base", "fixed")]
+    cp, cq = rng.normal(size=(1, 3)), rng.normal(size=(1, 4))
+    encoder = FrameTransformsEncoder(edges, constant, cp, cq)
+    p, wxyz = rng.normal(size=(3, 3)), rng.normal(size=(3, 4))
+    p[0, 1], wxyz[1, 0], wxyz[2, 3] = np.nan, -0.0, np.inf
+    if split_last:
+        data = encoder.encode(stamp_ns, p[:2], wxyz[:2], p[2], wxyz[2])
+    else:
+        data = encoder.encode(stamp_ns, p, wxyz)
+    sec, nsec = divmod(stamp_ns, 10**9)
+    stamp = {"seconds": sec or None, "nanos": nsec or None}
+
+    def transform(names, t, q):
+        return {
+            "timestamp": stamp,
+            "parent_frame_id": names[0],
+            "child_frame_id": names[1],
+            "translation": dict(zip("xyz", map(float, t), strict=True)),
+            "rotation": dict(zip("wxyz", map(float, q), strict=True)),
+        }
+
+    want = {
+        "transforms": [transform(e, t, q) for e, t, q in zip(edges, p, wxyz, strict=True)]
+        + [transform(constant[0], cp[0], cq[0])]
+    }
+    assert data == proto.encode(frame_transforms_schema(), want)

@@ -287,7 +287,7 @@ def field_encoder(schema: Schema, f: Field) -> Callable[[Any], bytes]:
         )
     if f.repeated and t == "sfixed64":
         return lambda v: delimited(np.asarray(v, dtype="<i8").tobytes())
-    if f.repeated and t in ("int64", "bool"):
+    if f.repeated and t in ("int64", "int32", "bool"):
         return lambda v: delimited(b"".join(varint(int(x)) for x in v))
     wt = _SCALARS[t][0]
     head = tag(f.number, wt)
@@ -298,7 +298,7 @@ def field_encoder(schema: Schema, f: Field) -> Callable[[Any], bytes]:
     elif t == "bool":
         true, false = head + b"\x01", head + b"\x00"
         one = lambda x: true if x else false  # noqa: E731
-    elif t == "int64":
+    elif t in ("int64", "int32"):  # int32: the same varint (negatives sign-extended)
         one = lambda x: head + varint(int(x))  # noqa: E731
     else:
         one = lambda x: delimited(x.encode())  # noqa: E731
