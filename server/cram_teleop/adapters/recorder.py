@@ -41,8 +41,9 @@ older files have neither and read as having no events and a start without the st
 Floats are written as their 8 bytes (protobuf `double`; format 2: Python's `json` shortest
 repr), so every value read back is the same float, bit for bit: the basis of bit-exact replay.
 The encodings and schemas are in `cram_teleop.adapters.recording_format` (JSON) and
-`recording_channels` (protobuf), the reading in `cram_teleop.adapters.recording_reader` (the
-JSON ones and the reading re-exported here).
+`recording_channels` (protobuf; the status from the `Status` object: `recording_status`),
+the MCAP writing in `recording_mcap`, the reading in `cram_teleop.adapters.recording_reader`
+(the JSON ones and the reading re-exported here).
 
 Bounded on disk and in memory: a file that grows past `max_file_bytes`, or reaches
 `max_file_chunks` chunks (the writer holds an index entry per chunk until the file is
