@@ -64,15 +64,16 @@ def record_session(
     after_tick=None,
     checker=None,
     environments_at: dict | None = None,
+    compiled: bool = True,
     **rec_kw,
 ):
     """A loop with a simulated clock closing on the drive model, recorded to `path`.
 
     `after_tick(k, recorder)`, if given, is called after every tick k; `checker` is the
     controller's initial environment, `environments_at` {tick: checker or None} those
-    submitted to the loop before a tick."""
+    submitted to the loop before a tick; `compiled` the controller's tick."""
     config = ControllerConfig.from_robot(ROBOT)
-    ctrl = Controller(ROBOT, config, HOME, checker=checker)
+    ctrl = Controller(ROBOT, config, HOME, checker=checker, compiled=compiled)
     clock = {"t": 0.0}
     loop = ControlLoop(ctrl, _Sink(), clock=lambda: clock["t"])
     recorder = SessionRecorder(
@@ -266,6 +267,41 @@ def test_both_formats_replay_bit_exact(tmp_path, encoding):
         assert enabled_at in with_status  # the change is in the file at its tick
     report = replay_recording(rec)
     assert report.bit_exact and report.ticks == 400 and report.code_mismatches == 0
+
+
+@pytest.mark.parametrize("encoding", ["protobuf", "json"])
+@pytest.mark.parametrize("compiled", [True, False])
+def test_the_session_names_its_tick_and_replay_runs_that_tick(
+    tmp_path, monkeypatch, encoding, compiled
+):
+    """The session message of either encoding carries the recording controller's tick, one
+    its schema in the file allows; replay builds its controller with that tick and replays
+    bit for bit."""
+    from mcap.reader import make_reader
+
+    from cram_teleop.control import controller as ctrl_mod
+
+    path = tmp_path / "s.mcap"
+    record_session(path, 250, encoding=encoding, compiled=compiled)
+    rec = read_recording(path)
+    name = "compiled" if compiled else "reference"
+    assert rec.session["tick"] == name
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    (channel,) = [c for c in summary.channels.values() if c.topic == rec_mod.TOPICS["session"]]
+    schema = json.loads(summary.schemas[channel.schema_id].data)
+    assert name in schema["properties"]["tick"]["enum"]
+    built = []
+
+    class Spy(Controller):
+        def __init__(self, *args, **kw) -> None:
+            super().__init__(*args, **kw)
+            built.append(self.tick_implementation)
+
+    monkeypatch.setattr(ctrl_mod, "Controller", Spy)
+    report = replay_recording(rec)
+    assert built == [name]
+    assert report.bit_exact and report.ticks == 250
 
 
 def test_a_config_change_is_recorded_and_replayed(tmp_path):
