@@ -44,8 +44,9 @@ NumPy reference tick it was recorded with, so that both stay bit-exact.
 Floats are written as their 8 bytes (protobuf `double`; format 2: Python's `json` shortest
 repr), so every value read back is the same float, bit for bit: the basis of bit-exact replay.
 The encodings and schemas are in `cram_teleop.adapters.recording_format` (JSON) and
-`recording_channels` (protobuf), the reading in `cram_teleop.adapters.recording_reader` (the
-JSON ones and the reading re-exported here).
+`recording_channels` (protobuf; the status from the `Status` object: `recording_status`),
+the MCAP writing in `recording_mcap`, the reading in `cram_teleop.adapters.recording_reader`
+(the JSON ones and the reading re-exported here).
 
 Bounded on disk and in memory: a file that grows past `max_file_bytes`, or reaches
 `max_file_chunks` chunks (the writer holds an index entry per chunk until the file is
@@ -77,9 +78,14 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from mcap.writer import CompressionType, Writer
+from mcap.writer import Writer
 
-from cram_teleop.adapters import recording_channels, recording_foxglove, recording_proto
+from cram_teleop.adapters import (
+    recording_channels,
+    recording_foxglove,
+    recording_proto,
+    recording_status,
+)
 from cram_teleop.adapters.recording_files import new_session_path, prune_recordings
 from cram_teleop.adapters.recording_format import (
     FORMAT,
@@ -98,6 +104,7 @@ from cram_teleop.adapters.recording_format import (
     tick_inputs_from_json,
     tick_inputs_to_json,
 )
+from cram_teleop.adapters.recording_mcap import MESSAGE_RECORD_BYTES, MessageAppender, new_writer
 from cram_teleop.adapters.recording_reader import (
     RecordedTick,
     Recording,
@@ -150,7 +157,6 @@ DEFAULT_MAX_FILE_CHUNKS = 4096
 the file is closed (it goes into the summary), and the writer closes a chunk at every flush
 (4 a second): about 8 MB an hour of one file. This many chunks (about 17 min, 2.5 MB of
 index) close the file whatever `max_file_bytes` allows."""
-_MESSAGE_RECORD_BYTES = 31  # an MCAP message record around its data: opcode, length, header
 
 
 # --- writing -------------------------------------------------------------------------------
@@ -238,11 +244,10 @@ class SessionRecorder:
         self._last_q = None  # the newest command's position (n,)
         self._proto = encoding == "protobuf"
         self._status_every = int(status_every) if self._proto else 1
-        self._prev_status: Status | None = None
+        self._prev_key: tuple | None = None  # status_change_key of the tick before
         self._tick_encoder = recording_channels.TickEncoder(len(controller.q), json_default)
         self._status_schema = recording_channels.status_schema(Status)
-        self._encode_status = recording_proto.compile_encoder(self._status_schema)
-        self._status_rows = recording_channels.status_row_keys(Status)
+        self._encode_status = recording_status.StatusEncoder(self._status_schema, Status)
         self._controller = controller
         self._robot = robot
         self._urdf = recording_foxglove.urdf_text(robot)  # attached to every file
@@ -303,16 +308,10 @@ class SessionRecorder:
         self._prune()
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         self._file_chunks = self._open_chunk_bytes = 0
-        self._prev_status = None  # a new file starts with a status
-        # format 3: zstd (the mcap library's own dependency) packs the doubles about a third
-        # smaller than LZ4, for about a microsecond more per tick (bench/bench_recorder.py)
-        compression = CompressionType.ZSTD if self._proto else CompressionType.LZ4
-        try:
-            import lz4.frame  # noqa: F401
-        except ImportError:
-            compression = CompressionType.ZSTD
-        self._writer = Writer(self._file, chunk_size=self._chunk_bytes, compression=compression)
+        self._prev_key = None  # a new file starts with a status
+        self._writer = new_writer(self._file, self._chunk_bytes, protobuf=self._proto)
         self._writer.start(profile="", library="cram-teleop recorder")
+        self._add_message = MessageAppender(self._writer).add
         log_ns = self._log_ns(now)
         if self._urdf is not None:  # for Foxglove's 3D panel, with /tf
             self._writer.add_attachment(
@@ -472,9 +471,10 @@ class SessionRecorder:
             data = json.dumps(
                 msg, separators=(",", ":"), allow_nan=False, default=json_default
             ).encode()
-        self._writer.add_message(self._channels[key], log_ns, data, log_ns, seq)
-        self._last_ns = max(self._last_ns, log_ns)
-        self._open_chunk_bytes += _MESSAGE_RECORD_BYTES + len(data)
+        self._add_message(self._channels[key], log_ns, data, seq)
+        if log_ns > self._last_ns:
+            self._last_ns = log_ns
+        self._open_chunk_bytes += MESSAGE_RECORD_BYTES + len(data)
         if self._open_chunk_bytes > self._chunk_bytes:  # the writer has just closed the chunk
             self._file_chunks += 1
             self._open_chunk_bytes = 0
@@ -487,6 +487,34 @@ class SessionRecorder:
             self._open_chunk_bytes = 0
 
     def _write_item(self, item: tuple) -> None:
+        if item[0] != "tick":
+            self._write_rare(item)
+            return
+        _, cmd, status, inputs = item
+        ns = self._log_ns(status.time)
+        k = status.tick
+        if self._proto:
+            self._write("tick", ns, k, self._tick_encoder.encode(k, status.time, cmd, inputs))
+            if self._status_due(status):
+                self._write("status", ns, k, self._encode_status(status))
+            # the 3D panel's link poses: 50 Hz at 500 Hz while moving, 1 Hz at rest
+            if k % self._status_every == 0 and self._tf.due(k, cmd.position, status.target):
+                self._write("tf", ns, k, self._tf.encode(ns, cmd.position, status))
+        else:
+            msg = {
+                "tick": k,
+                "now": status.time,
+                "inputs": tick_inputs_to_json(inputs),
+                "command": command_to_json(cmd),
+            }
+            self._write("tick", ns, k, msg)
+            self._write("status", ns, k, status_to_json(status))
+        self.written_ticks += 1
+        self._last_tick = k
+        self._last_q = cmd.position
+
+    def _write_rare(self, item: tuple) -> None:
+        """A configuration, environment or event item of the queue."""
         if item[0] == "config":
             _, status, config = item
             msg = {
@@ -502,35 +530,8 @@ class SessionRecorder:
             self._last_environment = (status.environment_version, environment)
             self._write_environment(self._log_ns(status.time), status.tick)
             return
-        if item[0] == "event":
-            t = item[1]
-            self._write("event", self._log_ns(t.time), t.tick, finite_json(t.to_json()))
-            return
-        _, cmd, status, inputs = item
-        ns = self._log_ns(status.time)
-        k = status.tick
-        if self._proto:
-            self._write("tick", ns, k, self._tick_encoder.encode(k, status.time, cmd, inputs))
-            if self._status_due(status):
-                d = recording_channels.status_to_proto(status_to_json(status), self._status_rows)
-                data = self._encode_status(d)
-                self._write("status", ns, k, data)
-            # the 3D panel's link poses: 50 Hz at 500 Hz while moving, 1 Hz at rest
-            if k % self._status_every == 0 and self._tf.due(k, cmd.position, status.target):
-                self._write("tf", ns, k, self._tf.encode(ns, cmd.position, status))
-            self._prev_status = status
-        else:
-            msg = {
-                "tick": k,
-                "now": status.time,
-                "inputs": tick_inputs_to_json(inputs),
-                "command": command_to_json(cmd),
-            }
-            self._write("tick", ns, k, msg)
-            self._write("status", ns, k, status_to_json(status))
-        self.written_ticks += 1
-        self._last_tick = k
-        self._last_q = cmd.position
+        t = item[1]  # an event
+        self._write("event", self._log_ns(t.time), t.tick, finite_json(t.to_json()))
 
     def _write_environment(self, log_ns: int, tick: int) -> None:
         """`/cram/environment`: the environment in force (its URDF: what rebuilds it)."""
@@ -544,18 +545,12 @@ class SessionRecorder:
         self._write("environment", log_ns, tick, msg)
 
     def _status_due(self, status: Status) -> bool:
-        """Format 3: every `status_every` ticks, the first of a file, and every change."""
-        p = self._prev_status
-        return (
-            status.tick % self._status_every == 0
-            or p is None
-            or p.code is not status.code
-            or p.activity is not status.activity
-            or p.mode is not status.mode
-            or (p.enabled, p.stop_latched, p.drive_connected, p.config_version)
-            != (status.enabled, status.stop_latched, status.drive_connected, status.config_version)
-            or p.conditions != status.conditions
-        )
+        """Format 3: every `status_every` ticks, the first of a file, and every change of
+        `recording_channels.status_change_key` (kept for the next tick)."""
+        key = recording_channels.status_change_key(status)
+        changed = key != self._prev_key  # enum members compare by identity first
+        self._prev_key = key
+        return changed or status.tick % self._status_every == 0
 
     def _write_stats(self, final: bool = False) -> None:
         msg = {
