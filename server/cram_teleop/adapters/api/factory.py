@@ -22,6 +22,7 @@ from cram_teleop.adapters.api import (
     stream,
 )
 from cram_teleop.adapters.api.deps import ApiContext
+from cram_teleop.adapters.api.fast_path import FastPathMiddleware
 from cram_teleop.adapters.api.routes_console import mount_console
 from cram_teleop.adapters.api.routes_state import API_PREFIX
 from cram_teleop.adapters.api.security import (
@@ -58,6 +59,7 @@ def create_app(
     clock: Callable[[], float] = time.monotonic,
     validate_config: bool = True,
     urdf_path: Path | None = None,
+    fast_path: bool = True,
 ) -> FastAPI:
     """Build the API application.
 
@@ -75,6 +77,8 @@ def create_app(
         validate_config: pre-check config patches against the robot's drive limits.
         urdf_path: the robot's URDF with its collision geometry (CRAM's when None), for the
             check of a new environment against the current configuration.
+        fast_path: answer the plain success of GET /state and PUT /target before FastAPI's
+            routing (`fast_path`; the same answers, cheaper). Off: the routes answer all.
 
     Returns:
         The FastAPI app; the API is under /api/v1, OpenAPI at /openapi.json and /docs.
@@ -106,6 +110,8 @@ def create_app(
     app.state.cram = ctx
     errors.install(app)
     env_path = API_PREFIX + routes_environment.PATH
+    if fast_path:  # added first: inside BodyGuardMiddleware, which sees the body before it
+        app.add_middleware(FastPathMiddleware, ctx=ctx, prefix=API_PREFIX)
     app.add_middleware(
         BodyGuardMiddleware,
         max_bytes=MAX_BODY_BYTES,
