@@ -11,7 +11,9 @@ Server CPU is the user + system time of the serve process (its own threads; the 
 and the drive simulator are other processes), read from /proc before and after the timed
 requests. The process also works while idle (it receives ~100 statuses a second):
 "net" subtracts that background rate, measured for `--idle-s` before the load, times the
-load's wall time. The load generator runs in this process, so none of its cost is counted.
+load's wall time. The load generator runs in this process, so none of its cost is counted
+there; "client" is this process's own CPU time per request (its 4 clients share one GIL, so
+it bounds the requests per second the bench can reach: about 1 / client).
 """
 
 from __future__ import annotations
@@ -135,9 +137,11 @@ def main(argv: list[str] | None = None) -> int:
         ]
         rows = []
         for name, request, status in cases:
+            own0 = time.process_time()
             rps, lat, cpu, wall = run_load(
                 request, base, token, args.requests, args.concurrency, status, cpu_s
             )
+            own = time.process_time() - own0  # the load generator's CPU, its warm-up included
             net = cpu - 1e-3 * idle_ms_per_s * wall
             rows.append(
                 (
@@ -149,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
                     1e3 * statistics.fmean(lat),
                     1e3 * cpu / len(lat),
                     1e3 * net / len(lat),
+                    1e3 * own / len(lat),
                 )
             )
     finally:
@@ -161,14 +166,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         "server CPU = user + system time of the serve (web) process per request; net = "
-        f"less its background rate (idle: {idle_ms_per_s:.1f} ms of CPU per s)"
+        f"less its background rate (idle: {idle_ms_per_s:.1f} ms of CPU per s); client = "
+        "CPU of this process (the load generator) per request"
     )
     header = f"{'endpoint':<12} {'requests':>8} {'req/s':>8} {'p50 [ms]':>9} {'p99 [ms]':>9} "
-    print(header + f"{'mean [ms]':>9} {'server CPU [ms]':>15} {'net [ms]':>8}")
-    for name, n, rps, p50, p99, mean, cpu_ms, net_ms in rows:
+    print(header + f"{'mean [ms]':>9} {'server CPU [ms]':>15} {'net [ms]':>8} {'client [ms]':>11}")
+    for name, n, rps, p50, p99, mean, cpu_ms, net_ms, own_ms in rows:
         print(
             f"{name:<12} {n:>8d} {rps:>8.0f} {p50:>9.2f} {p99:>9.2f} {mean:>9.2f} "
-            f"{cpu_ms:>15.3f} {net_ms:>8.3f}"
+            f"{cpu_ms:>15.3f} {net_ms:>8.3f} {own_ms:>11.3f}"
         )
     return 0
 

@@ -255,4 +255,5 @@ def uvicorn_config(
         http=PROTOCOLS[http],
         h11_max_incomplete_event_size=MAX_HEADER_BYTES,
         timeout_keep_alive=KEEP_ALIVE_TIMEOUT_S,
+        access_log=False,  # at log level warning it would never print, yet cost every request
     )
