@@ -5,7 +5,7 @@ running one), then sends a bounded load from a few concurrent httpx clients (kee
 one per thread) and prints requests per second, p50/p99 latency and the server (web)
 process's CPU time per request for each endpoint (the last only for a server it started)::
 
-    .venv/bin/python bench/bench_api.py --requests 2000 --concurrency 4
+    .venv/bin/python bench/bench_api.py --requests 2000 --concurrency 4 [--client stdlib]
 
 Server CPU is the user + system time of the serve process (its own threads; the controller
 and the drive simulator are other processes), read from /proc before and after the timed
@@ -19,6 +19,8 @@ it bounds the requests per second the bench can reach: about 1 / client).
 from __future__ import annotations
 
 import argparse
+import http.client
+import json
 import math
 import os
 import statistics
@@ -26,11 +28,46 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import httpx
 import numpy as np
 
 from cram_teleop.testing import CramServer
+
+
+class StdlibClient:
+    """A keep-alive HTTP/1.1 connection of the standard library (`http.client`), with the
+    part of `httpx.Client`'s interface the cases use: the lighter load generator, for the
+    server's throughput where httpx's own CPU time would be the bound."""
+
+    def __init__(self, base_url: str, headers: dict[str, str], timeout: float) -> None:
+        parts = urlsplit(base_url)
+        self._prefix = parts.path.rstrip("/")
+        self._headers = dict(headers)
+        self._conn = http.client.HTTPConnection(parts.hostname, parts.port, timeout=timeout)
+
+    def __enter__(self) -> StdlibClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._conn.close()
+
+    def _request(self, method: str, path: str, body: bytes | None, headers: dict) -> httpx.Response:
+        self._conn.request(method, self._prefix + path, body, {**self._headers, **headers})
+        r = self._conn.getresponse()
+        return httpx.Response(r.status, content=r.read())
+
+    def get(self, path: str) -> httpx.Response:
+        return self._request("GET", path, None, {})
+
+    def put(self, path: str, json: dict) -> httpx.Response:
+        body = _json_dumps(json).encode()
+        return self._request("PUT", path, body, {"Content-Type": "application/json"})
+
+
+_json_dumps = json.dumps
+CLIENTS = {"httpx": httpx.Client, "stdlib": StdlibClient}
 
 
 def run_load(
@@ -41,11 +78,13 @@ def run_load(
     concurrency: int,
     expect_status: int,
     cpu_s: Callable[[], float] | None = None,
+    client: str = "httpx",
 ) -> tuple[float, np.ndarray, float, float]:
     """Send `requests` requests over `concurrency` threads.
 
     Args:
         cpu_s: the server process's CPU time so far [s] (None: not known).
+        client: the HTTP client of each thread, a key of `CLIENTS`.
 
     Returns:
         (requests per second, latencies [s] of every request, server CPU time [s] spent
@@ -59,7 +98,7 @@ def run_load(
     start = threading.Barrier(concurrency + 1)
 
     def worker(i: int) -> None:
-        with httpx.Client(
+        with CLIENTS[client](
             base_url=base_url, headers={"Authorization": f"Bearer {token}"}, timeout=10.0
         ) as http:
             for _ in range(5):  # warm the connection
@@ -103,6 +142,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--requests", type=int, default=2000, help="per endpoint (2000)")
     parser.add_argument("--concurrency", type=int, default=4, help="client threads (4)")
     parser.add_argument(
+        "--client",
+        choices=sorted(CLIENTS),
+        default="httpx",
+        help="each thread's HTTP client: httpx (default) or the standard library's http.client",
+    )
+    parser.add_argument(
         "--idle-s", type=float, default=3.0, help="background CPU measured this long (3 s)"
     )
     args = parser.parse_args(argv)
@@ -139,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, request, status in cases:
             own0 = time.process_time()
             rps, lat, cpu, wall = run_load(
-                request, base, token, args.requests, args.concurrency, status, cpu_s
+                request, base, token, args.requests, args.concurrency, status, cpu_s, args.client
             )
             own = time.process_time() - own0  # the load generator's CPU, its warm-up included
             net = cpu - 1e-3 * idle_ms_per_s * wall
@@ -161,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
             server.stop()
 
     print(
-        f"\nloopback, {args.concurrency} concurrent keep-alive clients, {url}; "
+        f"\nloopback, {args.concurrency} concurrent keep-alive {args.client} clients, {url}; "
         f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}"
     )
     print(
