@@ -11,12 +11,21 @@ the only side effects (the lease taken, the target sent) follow the last check.
 
 Taken by the fast path (a subset of what the routes accept; the rest is the routes'):
 
-* `GET /api/v1/state`: one `Authorization: Bearer <the token>` header (scheme in any case),
-  a status whose state body validates. The query string is ignored, as the route does.
+* `GET /api/v1/state`: one `Authorization` header that the routes' own dependency
+  (`require_token`) accepts, a status whose state body validates. The query string is
+  ignored, as the route does.
 * `PUT /api/v1/target` without a query string (no `wait`): the same token, one
-  `Content-Type: application/json` exactly, at most one `X-Client-Id` (matching
-  `CLIENT_ID_PATTERN`), a body that `json.loads` reads (what FastAPI reads it with) and
-  `Pose` validates, an enabled controller and the lease free or held by the caller.
+  `Content-Type: application/json` exactly, at most one `X-Client-Id` (validated by pydantic
+  with `CLIENT_ID_PATTERN`, as the route's header parameter is), a body that `json.loads`
+  reads (what FastAPI reads it with) and `Pose` validates, an enabled controller and the
+  lease free or held by the caller.
+
+The checks are the routes' own functions wherever one exists (the token dependency, the
+models, `require_enabled_entry`, `check_lease`), not copies: a copy drifts (one compared the
+header's raw bytes and let through a token the route refuses: with non-ASCII characters or
+surrounding whitespace, which the route decodes as Latin-1 and strips).
+The 202 body is `model_dump_json`, which is what FastAPI >= 0.130 renders a response model
+with (before, `json.dumps`: `1e-05` where pydantic writes `0.00001`); pyproject requires it.
 
 `tests/adapters/test_api_fast_path.py` checks that each answer is the route's, byte for byte.
 It runs inside `BodyGuardMiddleware` (the body's size, deadline and JSON limits come first).
@@ -25,18 +34,21 @@ It runs inside `BodyGuardMiddleware` (the body's size, deadline and JSON limits 
 from __future__ import annotations
 
 import json
-import re
-import secrets
+from typing import Annotated
 
 from fastapi import HTTPException
-from pydantic import ValidationError
+from pydantic import Field, TypeAdapter, ValidationError
+from starlette.requests import Request
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from cram_teleop.adapters.api.deps import DEFAULT_CLIENT_ID, ApiContext, require_enabled_entry
 from cram_teleop.adapters.api.models import CLIENT_ID_PATTERN, Pose, TargetResult
+from cram_teleop.adapters.api.security import require_token
 from cram_teleop.control.lease import LeaseHeld
 
-_CLIENT_ID = re.compile(CLIENT_ID_PATTERN)
+_CLIENT_ID = TypeAdapter(Annotated[str, Field(pattern=CLIENT_ID_PATTERN)])
+"""The route's `X-Client-Id` check: pydantic's regex engine, whose `$` is the end of the
+text (Python's `re` also matches it before a final newline: "ui\\n" would pass)."""
 _JSON = b"application/json"
 
 
@@ -84,21 +96,25 @@ class FastPathMiddleware:
         self.ctx = ctx
         self.state_path = prefix + "/state"
         self.target_path = prefix + "/target"
-        self._bearer = b"bearer " + ctx.token.encode()
         self.answered = 0
 
-    def _authorized(self, headers: dict[bytes, bytes]) -> bool:
-        value = headers.get(b"authorization")
-        if value is None:
+    @staticmethod
+    async def _authorized(scope: Scope, headers: dict[bytes, bytes]) -> bool:
+        """Whether the routes' token dependency accepts the request (it raises a 401 when
+        not: the route is then to answer)."""
+        if b"authorization" not in headers:
             return False
-        # the scheme in any case; compared in constant time, as TokenBearer compares
-        return secrets.compare_digest(value[:7].lower() + value[7:], self._bearer)
+        try:
+            await require_token(Request(scope))
+        except HTTPException:
+            return False
+        return True
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] == "http" and not scope.get("root_path"):
             path, method = scope["path"], scope["method"]
             if path == self.state_path and method == "GET":
-                body = self._state(scope)
+                body = await self._state(scope)
                 if body is not None:
                     self.answered += 1
                     await _answer(send, 200, body)
@@ -108,10 +124,10 @@ class FastPathMiddleware:
                 return
         await self.app(scope, receive, send)
 
-    def _state(self, scope: Scope) -> bytes | None:
+    async def _state(self, scope: Scope) -> bytes | None:
         """The state body, or None when the route is to answer."""
         headers = _headers_once(scope)
-        if headers is None or not self._authorized(headers):
+        if headers is None or not await self._authorized(scope, headers):
             return None
         entry = self.ctx.status_entry()
         if entry is None:
@@ -131,7 +147,7 @@ class FastPathMiddleware:
             if not message.get("more_body", False):
                 break
         body = b"".join(chunks)
-        answer = self._try_target(scope, body)
+        answer = await self._try_target(scope, body)
         if answer is not None:
             self.answered += 1
             await _answer(send, 202, answer)
@@ -147,18 +163,21 @@ class FastPathMiddleware:
 
         await self.app(scope, replay, send)
 
-    def _try_target(self, scope: Scope, body: bytes) -> bytes | None:
+    async def _try_target(self, scope: Scope, body: bytes) -> bytes | None:
         """`put_target`'s 202 body when every check passes (the target then sent), or None
         when the route is to answer (nothing done)."""
         headers = _headers_once(scope)
         if headers is None or headers.get(b"content-type") != _JSON:
             return None
-        if not self._authorized(headers):
+        if not await self._authorized(scope, headers):
             return None
         raw_cid = headers.get(b"x-client-id")
         cid = DEFAULT_CLIENT_ID if raw_cid is None else raw_cid.decode("latin-1")
-        if raw_cid is not None and _CLIENT_ID.search(cid) is None:
-            return None
+        if raw_cid is not None:
+            try:
+                _CLIENT_ID.validate_python(cid)
+            except ValidationError:
+                return None
         try:
             pose = Pose.model_validate(json.loads(body))
         except (ValueError, ValidationError):  # JSONDecodeError, UnicodeDecodeError too
