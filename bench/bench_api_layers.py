@@ -1,14 +1,21 @@
-"""What the HTTP layers under the API cost: uvicorn's two protocols, with and without FastAPI.
+"""What the HTTP layers under the API cost: uvicorn's two protocols, with and without FastAPI,
+and the real API with and without its fast path.
 
-Serves, in a subprocess each, a fixed 1.5 kB JSON body on `GET /api/v1/state` from
+Serves, in a subprocess each,
 
-* `bare`: a three-line ASGI app (nothing but the protocol and the event loop), or
-* `fastapi`: a FastAPI app with that one route returning `Response(content=bytes)`,
+* `bare`: a fixed 1.5 kB JSON body on `GET /api/v1/state` from a three-line ASGI app
+  (nothing but the protocol and the event loop),
+* `fastapi`: the same body from a FastAPI app with that one route returning
+  `Response(content=bytes)`,
+* `api-routes`, `api-fast`: the real `create_app` (`fast_path=False` / `True`) over a
+  controller port holding one fixed status (a real controller's, the one the API tests use)
+  that records nothing: `GET /api/v1/state` and `PUT /api/v1/target` (the status never
+  changes, so its serialised part is built once; the real server's is rebuilt per status,
+  ~100 a second: `bench_api.py` measures that),
 
 under `uvicorn_config` (the limits of `http_server.py`) with `--http` h11 or httptools, and
 sends the same load as `bench_api.py` (its `run_load`), printing the server process's CPU
-time per request. The difference between rows is what a layer costs; the real API adds its
-own work on top (`bench_api.py`)::
+time per request. The difference between rows is what a layer costs::
 
     .venv/bin/python bench/bench_api_layers.py --requests 3000 --rounds 2
 """
@@ -25,7 +32,16 @@ from pathlib import Path
 
 BODY = b'{"x":' + b"1" * 1500 + b"}"
 START_TIMEOUT_S = 300.0
-VARIANTS = ("bare/h11", "bare/httptools", "fastapi/h11", "fastapi/httptools")
+VARIANTS = (
+    "bare/h11",
+    "bare/httptools",
+    "fastapi/h11",
+    "fastapi/httptools",
+    "api-routes/httptools",
+    "api-fast/httptools",
+)
+TOKEN = "bench-api-layers-token"
+Q0 = (0.65, 0.3, -0.3, 0.3, -0.3, 0.3, -0.3, 0.3, -0.3, 0.3, -0.3, 0.3)
 
 
 async def bare(scope, receive, send) -> None:
@@ -45,6 +61,61 @@ async def bare(scope, receive, send) -> None:
     await send({"type": "http.response.body", "body": BODY})
 
 
+class StaticPort:
+    """The part of `ControllerPort` the two routes use: one enabled controller's status (its
+    first after the drive settled), targets accepted and dropped."""
+
+    def __init__(self) -> None:
+        import numpy as np
+
+        from cram_teleop.control.config import ControllerConfig
+        from cram_teleop.control.controller import Controller, MeasuredState, TickInputs
+        from cram_teleop.core.jsonsafe import json_safe
+        from cram_teleop.core.robot import load_robot
+
+        self.robot = load_robot()
+        config = ControllerConfig.from_robot(self.robot)
+        q0 = np.array(Q0)
+        controller = Controller(self.robot, config, q0)
+        t, seq, status = 0.0, 0, None
+        while status is None or not status.enabled:  # the drive settles, then it enables
+            t, seq = t + config.dt, seq + 1
+            measured = MeasuredState(q0, seq, t)
+            _, status = controller.tick(t, TickInputs(measured=measured, drive_alive=True))
+        self.status = json_safe(status.to_json())
+        self.status["loop"] = {
+            "rate_hz": 500.0,
+            "rate_setpoint_hz": 500.0,
+            "period_error_p99_s": 1e-5,
+            "overruns": 0,
+        }
+        self.listeners = []
+
+    def add_status_listener(self, fn) -> None:
+        self.listeners.append(fn)
+
+    def send_target(self, pose: dict, source: str) -> None:
+        pass
+
+
+def api_app(fast_path: bool):
+    """The real API over a `StaticPort`."""
+    from cram_teleop.adapters.api import create_app
+    from cram_teleop.control.lease import ControlLease
+
+    port = StaticPort()
+    app = create_app(
+        client=port,
+        lease=ControlLease(idle_timeout_s=3.0),
+        token=TOKEN,
+        robot=port.robot,
+        fast_path=fast_path,
+    )
+    for fn in port.listeners:
+        fn(port.status)
+    return app
+
+
 def serve(variant: str, port: int) -> None:
     """Run the variant's server until terminated."""
     import uvicorn
@@ -61,7 +132,18 @@ def serve(variant: str, port: int) -> None:
         async def state() -> Response:
             return Response(content=BODY, media_type="application/json")
 
+    elif kind.startswith("api-"):
+        app = api_app(fast_path=kind == "api-fast")
     uvicorn.Server(uvicorn_config(app, "127.0.0.1", port, http=http)).run()
+
+
+def cases(variant: str) -> list[tuple[str, object, int]]:
+    """(name, request, expected status) of each load a variant is measured under."""
+    rows = [("GET /state", lambda h: h.get("/state"), 200)]
+    if variant.startswith("api-"):
+        pose = {"position": [0.5, 0.5, 1.0], "wxyz": [1.0, 0.0, 0.0, 0.0]}
+        rows.append(("PUT /target", lambda h: h.put("/target", json=pose), 202))
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -82,10 +164,10 @@ def main(argv: list[str] | None = None) -> int:
     from cram_teleop.testing import free_port
 
     print(
-        f"{args.requests} GET per row, {args.concurrency} keep-alive {args.client} clients; "
-        f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}"
+        f"{args.requests} requests per row, {args.concurrency} keep-alive {args.client} "
+        f"clients; {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}"
     )
-    print(f"{'round':<6} {'variant':<18} {'req/s':>7} {'server CPU [ms]':>15}")
+    print(f"{'round':<6} {'variant':<22} {'request':<12} {'req/s':>7} {'server CPU [ms]':>15}")
     for r in range(1, args.rounds + 1):
         for variant in VARIANTS:
             port = free_port()
@@ -103,20 +185,25 @@ def main(argv: list[str] | None = None) -> int:
                         if time.monotonic() > deadline or proc.poll() is not None:
                             raise SystemExit(f"{variant}: the server did not start") from None
                         time.sleep(0.1)
-                rps, lat, cpu, _ = run_load(
-                    lambda h: h.get("/state"),
-                    f"http://127.0.0.1:{port}/api/v1",
-                    "unused",
-                    args.requests,
-                    args.concurrency,
-                    200,
-                    lambda pid=proc.pid: process_cpu_s(pid),
-                    args.client,
-                )
+                for name, request, status in cases(variant):
+                    rps, lat, cpu, _ = run_load(
+                        request,
+                        f"http://127.0.0.1:{port}/api/v1",
+                        TOKEN,
+                        args.requests,
+                        args.concurrency,
+                        status,
+                        lambda pid=proc.pid: process_cpu_s(pid),
+                        args.client,
+                    )
+                    print(
+                        f"{r:<6} {variant:<22} {name:<12} {rps:>7.0f} "
+                        f"{1e3 * cpu / len(lat):>15.3f}",
+                        flush=True,
+                    )
             finally:
                 proc.terminate()
                 proc.wait(10)
-            print(f"{r:<6} {variant:<18} {rps:>7.0f} {1e3 * cpu / len(lat):>15.3f}", flush=True)
     print(f"# load average at the end {os.getloadavg()[0]:.1f}")
     return 0
 
