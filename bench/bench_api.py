@@ -5,7 +5,7 @@ running one), then sends a bounded load from a few concurrent httpx clients (kee
 one per thread) and prints requests per second, p50/p99 latency and the server (web)
 process's CPU time per request for each endpoint (the last only for a server it started)::
 
-    .venv/bin/python bench/bench_api.py --requests 2000 --concurrency 4 [--client stdlib]
+    .venv/bin/python bench/bench_api.py --requests 2000 --concurrency 4 [--client stdlib] [--threads]
 
 Server CPU is the user + system time of the serve process (its own threads; the controller
 and the drive simulator are other processes), read from /proc before and after the timed
@@ -13,7 +13,9 @@ requests. The process also works while idle (it receives ~100 statuses a second)
 "net" subtracts that background rate, measured for `--idle-s` before the load, times the
 load's wall time. The load generator runs in this process, so none of its cost is counted
 there; "client" is this process's own CPU time per request (its 4 clients share one GIL, so
-it bounds the requests per second the bench can reach: about 1 / client).
+it bounds the requests per second the bench can reach: about 1 / client). `--threads` splits
+the serve process's CPU by thread name (the event loop's Python thread, Zenoh's runtime
+threads...), background included.
 """
 
 from __future__ import annotations
@@ -134,6 +136,23 @@ def process_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """User + system CPU time [s] so far of process `pid`'s live threads, summed by thread
+    name with its digits dropped (`rx-0`, `rx-1` -> `rx-`; the Python threads are named
+    after the interpreter)."""
+    out: dict[str, float] = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            text = (task / "stat").read_text()
+        except OSError:  # the thread ended meanwhile
+            continue
+        name = text[text.index("(") + 1 : text.rindex(")")].rstrip("0123456789")
+        fields = text.rsplit(")", 1)[1].split()
+        cpu = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        out[name] = out.get(name, 0.0) + cpu
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print the table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -149,6 +168,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--idle-s", type=float, default=3.0, help="background CPU measured this long (3 s)"
+    )
+    parser.add_argument(
+        "--threads",
+        action="store_true",
+        help="also print the serve process's CPU per request by thread name",
     )
     args = parser.parse_args(argv)
     if args.requests < args.concurrency or args.concurrency < 1:
@@ -180,13 +204,18 @@ def main(argv: list[str] | None = None) -> int:
             ("GET /state", lambda h: h.get("/state"), 200),
             ("PUT /target", lambda h: h.put("/target", json=home), 202),
         ]
-        rows = []
+        rows, by_thread = [], []
         for name, request, status in cases:
             own0 = time.process_time()
+            threads0 = thread_cpu_s(pid) if args.threads and cpu_s else {}
             rps, lat, cpu, wall = run_load(
                 request, base, token, args.requests, args.concurrency, status, cpu_s, args.client
             )
             own = time.process_time() - own0  # the load generator's CPU, its warm-up included
+            if threads0:  # warm-up included, as for `own`
+                threads1 = thread_cpu_s(pid)
+                used = {k: v - threads0.get(k, 0.0) for k, v in threads1.items()}
+                by_thread.append((name, {k: 1e3 * v / len(lat) for k, v in used.items()}))
             net = cpu - 1e-3 * idle_ms_per_s * wall
             rows.append(
                 (
@@ -221,6 +250,10 @@ def main(argv: list[str] | None = None) -> int:
             f"{name:<12} {n:>8d} {rps:>8.0f} {p50:>9.2f} {p99:>9.2f} {mean:>9.2f} "
             f"{cpu_ms:>15.3f} {net_ms:>8.3f} {own_ms:>11.3f}"
         )
+    for name, per_thread in by_thread:
+        top = sorted(per_thread.items(), key=lambda kv: -kv[1])
+        parts = ", ".join(f"{k or '?'} {v:.3f}" for k, v in top if v > 0)
+        print(f"{name}: server CPU by thread [ms per request, background included]: {parts}")
     return 0
 
 
