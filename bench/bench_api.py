@@ -5,18 +5,24 @@ running one), then sends a bounded load from a few concurrent httpx clients (kee
 one per thread) and prints requests per second, p50/p99 latency and the server (web)
 process's CPU time per request for each endpoint (the last only for a server it started)::
 
-    .venv/bin/python bench/bench_api.py --requests 2000 --concurrency 4
+    .venv/bin/python bench/bench_api.py --requests 2000 --concurrency 4 [--client stdlib] [--threads]
 
 Server CPU is the user + system time of the serve process (its own threads; the controller
 and the drive simulator are other processes), read from /proc before and after the timed
 requests. The process also works while idle (it receives ~100 statuses a second):
 "net" subtracts that background rate, measured for `--idle-s` before the load, times the
-load's wall time. The load generator runs in this process, so none of its cost is counted.
+load's wall time. The load generator runs in this process, so none of its cost is counted
+there; "client" is this process's own CPU time per request (its 4 clients share one GIL, so
+it bounds the requests per second the bench can reach: about 1 / client). `--threads` splits
+the serve process's CPU by thread name (the event loop's Python thread, Zenoh's runtime
+threads...), background included.
 """
 
 from __future__ import annotations
 
 import argparse
+import http.client
+import json
 import math
 import os
 import statistics
@@ -24,11 +30,46 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import httpx
 import numpy as np
 
 from cram_teleop.testing import CramServer
+
+
+class StdlibClient:
+    """A keep-alive HTTP/1.1 connection of the standard library (`http.client`), with the
+    part of `httpx.Client`'s interface the cases use: the lighter load generator, for the
+    server's throughput where httpx's own CPU time would be the bound."""
+
+    def __init__(self, base_url: str, headers: dict[str, str], timeout: float) -> None:
+        parts = urlsplit(base_url)
+        self._prefix = parts.path.rstrip("/")
+        self._headers = dict(headers)
+        self._conn = http.client.HTTPConnection(parts.hostname, parts.port, timeout=timeout)
+
+    def __enter__(self) -> StdlibClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._conn.close()
+
+    def _request(self, method: str, path: str, body: bytes | None, headers: dict) -> httpx.Response:
+        self._conn.request(method, self._prefix + path, body, {**self._headers, **headers})
+        r = self._conn.getresponse()
+        return httpx.Response(r.status, content=r.read())
+
+    def get(self, path: str) -> httpx.Response:
+        return self._request("GET", path, None, {})
+
+    def put(self, path: str, json: dict) -> httpx.Response:
+        body = _json_dumps(json).encode()
+        return self._request("PUT", path, body, {"Content-Type": "application/json"})
+
+
+_json_dumps = json.dumps
+CLIENTS = {"httpx": httpx.Client, "stdlib": StdlibClient}
 
 
 def run_load(
@@ -39,11 +80,13 @@ def run_load(
     concurrency: int,
     expect_status: int,
     cpu_s: Callable[[], float] | None = None,
+    client: str = "httpx",
 ) -> tuple[float, np.ndarray, float, float]:
     """Send `requests` requests over `concurrency` threads.
 
     Args:
         cpu_s: the server process's CPU time so far [s] (None: not known).
+        client: the HTTP client of each thread, a key of `CLIENTS`.
 
     Returns:
         (requests per second, latencies [s] of every request, server CPU time [s] spent
@@ -57,7 +100,7 @@ def run_load(
     start = threading.Barrier(concurrency + 1)
 
     def worker(i: int) -> None:
-        with httpx.Client(
+        with CLIENTS[client](
             base_url=base_url, headers={"Authorization": f"Bearer {token}"}, timeout=10.0
         ) as http:
             for _ in range(5):  # warm the connection
@@ -93,6 +136,23 @@ def process_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """User + system CPU time [s] so far of process `pid`'s live threads, summed by thread
+    name with its digits dropped (`rx-0`, `rx-1` -> `rx-`; the Python threads are named
+    after the interpreter)."""
+    out: dict[str, float] = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            text = (task / "stat").read_text()
+        except OSError:  # the thread ended meanwhile
+            continue
+        name = text[text.index("(") + 1 : text.rindex(")")].rstrip("0123456789")
+        fields = text.rsplit(")", 1)[1].split()
+        cpu = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        out[name] = out.get(name, 0.0) + cpu
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print the table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -101,7 +161,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--requests", type=int, default=2000, help="per endpoint (2000)")
     parser.add_argument("--concurrency", type=int, default=4, help="client threads (4)")
     parser.add_argument(
+        "--client",
+        choices=sorted(CLIENTS),
+        default="httpx",
+        help="each thread's HTTP client: httpx (default) or the standard library's http.client",
+    )
+    parser.add_argument(
         "--idle-s", type=float, default=3.0, help="background CPU measured this long (3 s)"
+    )
+    parser.add_argument(
+        "--threads",
+        action="store_true",
+        help="also print the serve process's CPU per request by thread name",
     )
     args = parser.parse_args(argv)
     if args.requests < args.concurrency or args.concurrency < 1:
@@ -133,11 +204,18 @@ def main(argv: list[str] | None = None) -> int:
             ("GET /state", lambda h: h.get("/state"), 200),
             ("PUT /target", lambda h: h.put("/target", json=home), 202),
         ]
-        rows = []
+        rows, by_thread = [], []
         for name, request, status in cases:
+            own0 = time.process_time()
+            threads0 = thread_cpu_s(pid) if args.threads and cpu_s else {}
             rps, lat, cpu, wall = run_load(
-                request, base, token, args.requests, args.concurrency, status, cpu_s
+                request, base, token, args.requests, args.concurrency, status, cpu_s, args.client
             )
+            own = time.process_time() - own0  # the load generator's CPU, its warm-up included
+            if threads0:  # warm-up included, as for `own`
+                threads1 = thread_cpu_s(pid)
+                used = {k: v - threads0.get(k, 0.0) for k, v in threads1.items()}
+                by_thread.append((name, {k: 1e3 * v / len(lat) for k, v in used.items()}))
             net = cpu - 1e-3 * idle_ms_per_s * wall
             rows.append(
                 (
@@ -149,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
                     1e3 * statistics.fmean(lat),
                     1e3 * cpu / len(lat),
                     1e3 * net / len(lat),
+                    1e3 * own / len(lat),
                 )
             )
     finally:
@@ -156,20 +235,25 @@ def main(argv: list[str] | None = None) -> int:
             server.stop()
 
     print(
-        f"\nloopback, {args.concurrency} concurrent keep-alive clients, {url}; "
+        f"\nloopback, {args.concurrency} concurrent keep-alive {args.client} clients, {url}; "
         f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}"
     )
     print(
         "server CPU = user + system time of the serve (web) process per request; net = "
-        f"less its background rate (idle: {idle_ms_per_s:.1f} ms of CPU per s)"
+        f"less its background rate (idle: {idle_ms_per_s:.1f} ms of CPU per s); client = "
+        "CPU of this process (the load generator) per request"
     )
     header = f"{'endpoint':<12} {'requests':>8} {'req/s':>8} {'p50 [ms]':>9} {'p99 [ms]':>9} "
-    print(header + f"{'mean [ms]':>9} {'server CPU [ms]':>15} {'net [ms]':>8}")
-    for name, n, rps, p50, p99, mean, cpu_ms, net_ms in rows:
+    print(header + f"{'mean [ms]':>9} {'server CPU [ms]':>15} {'net [ms]':>8} {'client [ms]':>11}")
+    for name, n, rps, p50, p99, mean, cpu_ms, net_ms, own_ms in rows:
         print(
             f"{name:<12} {n:>8d} {rps:>8.0f} {p50:>9.2f} {p99:>9.2f} {mean:>9.2f} "
-            f"{cpu_ms:>15.3f} {net_ms:>8.3f}"
+            f"{cpu_ms:>15.3f} {net_ms:>8.3f} {own_ms:>11.3f}"
         )
+    for name, per_thread in by_thread:
+        top = sorted(per_thread.items(), key=lambda kv: -kv[1])
+        parts = ", ".join(f"{k or '?'} {v:.3f}" for k, v in top if v > 0)
+        print(f"{name}: server CPU by thread [ms per request, background included]: {parts}")
     return 0
 
 
