@@ -42,10 +42,16 @@ from pathlib import Path
 
 import numpy as np
 
+from bench_host_pauses import steal_ticks
 from cram_teleop.adapters.bus import JointBus, open_session
 from cram_teleop.adapters.ctrl_bus import ControllerClient
 from cram_teleop.testing import free_port, launch_chromium
 from cram_teleop.testing import spawn_cram as spawn
+
+
+def steal_share(before: tuple[int, int], after: tuple[int, int]) -> float:
+    """Percent of the CPU time between two `steal_ticks()` readings that was stolen."""
+    return 100.0 * (after[0] - before[0]) / max(1, after[1] - before[1])
 
 
 def row(name: str, r: dict) -> None:
@@ -428,16 +434,20 @@ def run_load(seconds: float, env: str | None, rate: int = 500) -> dict:
             client = ControllerClient(session, "cram")
             if client.wait_status(lambda s: s["drive_connected"] and s["enabled"], 60) is None:
                 raise SystemExit(f"serve did not start: {client.status}")
+            st0 = steal_ticks()
             base = sample_loop(client, seconds)
+            base["steal"] = steal_share(st0, steal_ticks())
             print(
-                f"| {rate} Hz, serve with scene, recording, no clients{where} | {base['rate_hz']:.1f} | {base['median_ms']:.3f} | {base['p99_ms']:.3f} | {base['max_ms']:.3f} |"
+                f"| {rate} Hz, serve with scene, recording, no clients{where}, steal {base['steal']:.1f} % | {base['rate_hz']:.1f} | {base['median_ms']:.3f} | {base['p99_ms']:.3f} | {base['max_ms']:.3f} |"
             )
             stop, threads = start_load(api, viser, token, seconds)
             time.sleep(3)
+            st0 = steal_ticks()
             loaded = sample_loop(client, seconds)
+            loaded["steal"] = steal_share(st0, steal_ticks())
             stop.set()
             print(
-                f"| {rate} Hz, 3 browsers + 200 req/s API + recording{where} | {loaded['rate_hz']:.1f} | {loaded['median_ms']:.3f} | {loaded['p99_ms']:.3f} | {loaded['max_ms']:.3f} |"
+                f"| {rate} Hz, 3 browsers + 200 req/s API + recording{where}, steal {loaded['steal']:.1f} % | {loaded['rate_hz']:.1f} | {loaded['median_ms']:.3f} | {loaded['p99_ms']:.3f} | {loaded['max_ms']:.3f} |"
             )
             for t in threads:
                 t.join(10)
@@ -480,10 +490,16 @@ def main(
                 for env in (None, environment) if environment else (None,):
                     r = run_load(seconds, env, rate)
                     results.setdefault("loaded", []).append((run + 1, rate, env, r))
-        print("\nloaded runs (worst 0.5 s sample of each): run, rate, p99 [ms], max [ms]")
+        print(
+            "\nloaded runs (worst 0.5 s sample of each): run, rate, p99 [ms], max [ms], and the "
+            "share of the time the hypervisor stole (bench_host_pauses.py)"
+        )
         for run, rate, env, r in results["loaded"]:
             where = f" in {os.path.basename(env)}" if env else ""
-            print(f"  run {run}, {rate} Hz{where}: p99 {r['p99_ms']:.3f}, max {r['max_ms']:.3f}")
+            print(
+                f"  run {run}, {rate} Hz{where}: p99 {r['p99_ms']:.3f}, max {r['max_ms']:.3f}, "
+                f"steal {r['steal']:.1f} %"
+            )
     if skip_bare:
         print(f"{os.cpu_count()} CPUs, load average at the end {os.getloadavg()[0]:.1f}")
         return 0
