@@ -14,6 +14,7 @@ import asyncio
 import copy
 import json
 import math
+import sys
 
 import pytest
 from fastapi.testclient import TestClient
@@ -234,7 +235,10 @@ def test_a_quaternion_off_unit_is_normalised_as_the_route_does(rig):
     rig.assert_same("PUT", TARGET, json=pose, headers=AUTH)
     assert rig.answered() == 1
     norm = math.sqrt(sum(v * v for v in rig.ports[0].sent[0][0]["wxyz"]))
-    assert norm == pytest.approx(1.0, abs=4e-16)  # two ulps of 1.0: one rounding per step
+    # The normalised quaternion's norm is 1 within (n/2 + 2) u (the norm's rounding, then a
+    # division per component; n = 4, u = eps / 2), and recomputing it here adds (n/2 + 1) u
+    # (Higham, Accuracy and Stability of Numerical Algorithms, sec. 3.1): 7 u in all.
+    assert norm == pytest.approx(1.0, abs=7 * sys.float_info.epsilon / 2)
 
 
 def _put_cases():

@@ -39,11 +39,12 @@ from typing import Annotated
 from fastapi import HTTPException
 from pydantic import Field, TypeAdapter, ValidationError
 from starlette.requests import Request
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from cram_teleop.adapters.api.deps import DEFAULT_CLIENT_ID, ApiContext, require_enabled_entry
-from cram_teleop.adapters.api.models import CLIENT_ID_PATTERN, Pose, TargetResult
-from cram_teleop.adapters.api.security import require_token
+from cram_teleop.adapters.api.models import CLIENT_ID_PATTERN, Pose
+from cram_teleop.adapters.api.routes_target import not_waited
+from cram_teleop.adapters.api.security import replaying, require_token
 from cram_teleop.control.lease import LeaseHeld
 
 _CLIENT_ID = TypeAdapter(Annotated[str, Field(pattern=CLIENT_ID_PATTERN)])
@@ -152,16 +153,7 @@ class FastPathMiddleware:
             self.answered += 1
             await _answer(send, 202, answer)
             return
-        replayed = False
-
-        async def replay() -> Message:
-            nonlocal replayed
-            if not replayed:
-                replayed = True
-                return {"type": "http.request", "body": body, "more_body": False}
-            return await receive()
-
-        await self.app(scope, replay, send)
+        await self.app(scope, replaying(body, receive), send)
 
     async def _try_target(self, scope: Scope, body: bytes) -> bytes | None:
         """`put_target`'s 202 body when every check passes (the target then sent), or None
@@ -190,13 +182,4 @@ class FastPathMiddleware:
             return None
         target = pose.to_json()
         ctx.client.send_target(target, cid)
-        result = TargetResult(
-            target=target,
-            reached=None,
-            reason="not_waited",
-            code=None if status is None else status.code,
-            error_position=None,
-            error_rotation=None,
-            elapsed_s=0.0,
-        )
-        return result.model_dump_json(by_alias=True).encode()
+        return not_waited(target, status).model_dump_json(by_alias=True).encode()

@@ -53,6 +53,14 @@ class _HeadGuard:
     _header_timer: asyncio.TimerHandle | None = None
     _head = b""  # the current request's head so far, while it is incomplete
 
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)  # type: ignore[misc]
+        self._arm_header_deadline()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._disarm_header_deadline()
+        super().connection_lost(exc)  # type: ignore[misc]
+
     def _awaiting_head(self) -> bool:  # pragma: no cover - each protocol says
         raise NotImplementedError
 
@@ -106,14 +114,6 @@ class GuardedH11Protocol(_HeadGuard, H11Protocol):
     request on it; it ends when h11 has the whole request head.
     """
 
-    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
-        super().connection_made(transport)
-        self._arm_header_deadline()
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        self._disarm_header_deadline()
-        super().connection_lost(exc)
-
     def _awaiting_head(self) -> bool:
         return self.conn.their_state is h11.IDLE
 
@@ -165,14 +165,6 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
     _in_head = True  # the parser has not yet completed the head of the next request
     _head_bytes = 0  # the current head's URL and header bytes as parsed
     _head_refused = False
-
-    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
-        super().connection_made(transport)
-        self._arm_header_deadline()
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        self._disarm_header_deadline()
-        super().connection_lost(exc)
 
     def _awaiting_head(self) -> bool:
         return self._in_head

@@ -83,15 +83,7 @@ async def put_target(
     target = pose.to_json()
     ctx.client.send_target(target, cid)
     if not wait:
-        return TargetResult(
-            target=target,
-            reached=None,
-            reason="not_waited",
-            code=None if status is None else status.code,
-            error_position=None,
-            error_rotation=None,
-            elapsed_s=0.0,
-        )
+        return not_waited(target, status)
     response.status_code = 200
     t0 = time.monotonic()
     state = {"seen": False, "reason": "timeout"}
@@ -135,4 +127,18 @@ async def put_target(
         error_position=last.error_position if on_target else None,
         error_rotation=last.error_rotation if on_target else None,
         elapsed_s=time.monotonic() - t0,
+    )
+
+
+def not_waited(target: dict, status) -> TargetResult:
+    """The 202 of a target sent without `wait`: the code of the status it was sent under
+    (`status`: the parsed status, or None). The fast path answers with it too."""
+    return TargetResult(
+        target=target,
+        reached=None,
+        reason="not_waited",
+        code=None if status is None else status.code,
+        error_position=None,
+        error_rotation=None,
+        elapsed_s=0.0,
     )

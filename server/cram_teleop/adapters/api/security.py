@@ -270,13 +270,19 @@ class BodyGuardMiddleware:
                 issue = {"loc": ["body"], "msg": msg, "type": "json_invalid"}
                 await self._reply(send, 422, [issue], message=f"body: {msg}")
                 return
-        replayed = False
+        await self.app(scope, replaying(body, receive), send)
 
-        async def replay() -> Message:
-            nonlocal replayed
-            if not replayed:
-                replayed = True
-                return {"type": "http.request", "body": body, "more_body": False}
-            return await receive()
 
-        await self.app(scope, replay, send)
+def replaying(body: bytes, receive: Receive) -> Receive:
+    """A `receive` that hands on `body`, already read whole, as one message, then defers
+    to `receive` (a disconnect, for the app that reads on)."""
+    replayed = False
+
+    async def replay() -> Message:
+        nonlocal replayed
+        if not replayed:
+            replayed = True
+            return {"type": "http.request", "body": body, "more_body": False}
+        return await receive()
+
+    return replay
