@@ -30,7 +30,14 @@ from cram_teleop.adapters.recorder import (
 )
 from cram_teleop.app.replay import replay_recording
 from cram_teleop.control.config import ControllerConfig
-from cram_teleop.control.controller import Controller, Event, EventKind, MeasuredState, TickInputs
+from cram_teleop.control.controller import (
+    Command,
+    Controller,
+    Event,
+    EventKind,
+    MeasuredState,
+    TickInputs,
+)
 from cram_teleop.control.loop import ControlLoop
 from cram_teleop.core.configurations import cram_configurations
 from cram_teleop.core.drive_model import DriveModel
@@ -256,17 +263,23 @@ def test_both_formats_replay_bit_exact(tmp_path, encoding):
     path = tmp_path / "s.mcap"
     record_session(path, 400, encoding=encoding)
     rec = read_recording(path)
-    assert rec.session["format_version"] == {"protobuf": 3, "json": 2}[encoding]
+    assert rec.session["format_version"] == {"protobuf": 4, "json": 2}[encoding]
     assert [t.tick for t in rec.ticks] == list(range(1, 401))
     with_status = [t.tick for t in rec.ticks if t.status is not None]
+    with_command = [t.tick for t in rec.ticks if t.command is not None]
     if encoding == "json":
-        assert with_status == list(range(1, 401))
-    else:
+        assert with_status == with_command == list(range(1, 401))
+    else:  # format 4: the command only with the status
         assert set(range(10, 401, 10)) | {1} <= set(with_status) < set(range(1, 401))
-        enabled_at = next(t.tick for t in rec.ticks[1:] if t.command["enabled"])
-        assert enabled_at in with_status  # the change is in the file at its tick
+        assert with_command == with_status
+        enabled_at = next(t.tick for t in rec.ticks if t.status and t.status["enabled"])
+        assert rec.ticks[enabled_at - 1].command["enabled"]  # the change at its tick
+        assert not rec.ticks[enabled_at - 2].status["enabled"]  # a status the tick before
     report = replay_recording(rec)
     assert report.bit_exact and report.ticks == 400 and report.code_mismatches == 0
+    assert report.commands_compared == len(with_command)
+    if encoding == "protobuf":  # every command not written is checked by a CRC
+        assert report.crc_mismatches == 0 and report.crc_checked >= len(with_command)
 
 
 @pytest.mark.parametrize("encoding", ["protobuf", "json"])
@@ -584,9 +597,11 @@ def test_the_writer_index_is_bounded_by_max_file_chunks(tmp_path):
             chunks.append(make_reader(f).get_summary().statistics.chunk_count)
     grown = held[ticks] - held[warmup]
     assert grown <= cap * 2048, f"{grown / (ticks - warmup):.0f} bytes per tick"
-    # checked after each tick, whose two messages can each close a chunk, after a flush may
-    # have closed one; plus the chunk of the final statistics
-    assert len(chunks) >= 20 and max(chunks) <= cap + 3, chunks
+    # checked after each tick, whose messages (tick, status, /tf) can each close a chunk,
+    # after a flush may have closed one: cap - 1 + 1 + 3; format 4 closes the file after the
+    # next tick when the one that filled it had no command in the file (one more flush and
+    # three messages); plus the chunk of the final statistics: cap + 7
+    assert len(chunks) >= 20 and max(chunks) <= cap + 7, chunks
 
 
 def test_old_recordings_beyond_the_total_cap_are_deleted_oldest_first(tmp_path):
@@ -616,3 +631,129 @@ def test_caps_must_be_consistent(tmp_path):
     ctrl = Controller(ROBOT, ControllerConfig.from_robot(ROBOT), HOME)
     with pytest.raises(ValueError, match="max_total_bytes"):
         SessionRecorder(tmp_path / "a.mcap", ctrl, {}, max_file_bytes=2_000, max_total_bytes=1_000)
+
+
+# --- format 4: the command on status ticks, predicted inputs -------------------------------
+
+
+def _flip_last_bit(a: np.ndarray) -> np.ndarray:
+    b = np.array(a, dtype="<f8")
+    b.view("<i8")[0] ^= 1
+    return b
+
+
+@pytest.mark.parametrize("where", ["between status ticks", "after the last status tick"])
+def test_a_command_that_differs_without_a_recorded_command_is_caught_by_its_crc(
+    tmp_path, monkeypatch, where
+):
+    """Format 4 writes no command on most ticks: a replayed command one bit off on such a
+    tick (and on no other: the controller's state is left alone) makes the replay not
+    bit-exact through the CRC-32 of the next recorded command, or of the final statistics
+    for the ticks after the last one."""
+    from cram_teleop.control import controller as ctrl_mod
+
+    path = tmp_path / "s.mcap"
+    record_session(path, 405)
+    rec = read_recording(path)
+    assert replay_recording(rec).bit_exact
+    without = [t.tick for t in rec.ticks if t.command is None]
+    if where == "between status ticks":
+        flip = next(k for k in without if k > 300)
+    else:
+        flip = 405
+        assert rec.ticks[-1].command is None and rec.stats["commands_through_tick"] == 405
+    assert flip in without
+
+    class OneBitOff(Controller):
+        def tick(self, now, inputs, **kw):
+            cmd, status = super().tick(now, inputs, **kw)
+            if status.tick == flip:
+                cmd = Command(_flip_last_bit(cmd.position), cmd.velocity, *cmd_flags(cmd))
+            return cmd, status
+
+    monkeypatch.setattr(ctrl_mod, "Controller", OneBitOff)
+    report = replay_recording(rec)
+    assert not report.bit_exact and report.crc_mismatches == 1
+    assert report.max_position_diff == 0.0 and report.max_velocity_diff == 0.0  # not seen there
+
+
+def cmd_flags(cmd) -> tuple[bool, bool]:
+    return cmd.enabled, cmd.stop_latched
+
+
+V3_RECORDING = Path(__file__).parent / "data" / "session-v3.mcap"
+"""Recorded by the code before format 4 (format 3: every tick's command, the measured state as
+doubles): the loop of `record_session` closing on the drive model at 500 Hz for 240 ticks, a
+target submitted at tick 170, the default `status_every`."""
+
+
+def test_a_version_3_recording_reads_and_replays_bit_exact():
+    rec = read_recording(V3_RECORDING)
+    assert rec.session["format_version"] == 3 and not rec.truncated
+    assert [t.tick for t in rec.ticks] == list(range(1, 241))
+    assert all(t.command is not None and t.commands_crc32 is None for t in rec.ticks)
+    assert any(t.status is None for t in rec.ticks)  # format 3 skips statuses too
+    moving = [t for t in rec.ticks if any(t.command["velocity"])]
+    assert len(moving) > 40, "the fixture moves the arm (else bit-exact replay proves little)"
+    report = replay_recording(rec)
+    assert report.bit_exact and report.ticks == 240 and report.code_mismatches == 0
+    assert report.commands_compared == 240 and report.crc_checked == 0
+
+
+def _tick_messages_by_chunk(path: Path) -> list[list[bytes]]:
+    """The `/cram/tick` message bytes of each chunk of `path`, in file order."""
+    from mcap.records import Channel, Chunk, Message
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    out, tick_channels = [], set()
+    with open(path, "rb") as f:
+        for record in StreamReader(f, emit_chunks=True).records:
+            if not isinstance(record, Chunk):
+                continue
+            msgs = []
+            for r in breakup_chunk(record):
+                if isinstance(r, Channel) and r.topic == rec_mod.TOPICS["tick"]:
+                    tick_channels.add(r.id)
+                elif isinstance(r, Message) and r.channel_id in tick_channels:
+                    msgs.append(r.data)
+            if msgs:
+                out.append(msgs)
+    return out
+
+
+def _same(a: dict, b: dict) -> bool:
+    """Equal with every float's bits (json.dumps tells -0.0 from 0.0 and keeps 17 digits)."""
+    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
+def test_every_chunk_decodes_on_its_own_and_a_lost_tick_never_decodes_wrong(tmp_path):
+    """The first tick of each chunk is a key tick: a fresh decoder reads each chunk into the
+    ticks the whole file reads; with a tick message lost, the ticks after it in its chunk
+    raise instead of decoding into other values."""
+    from cram_teleop.adapters import recording_channels, recording_proto
+
+    path = tmp_path / "s.mcap"
+    record_session(path, 400, chunk_bytes=4096)
+    by_tick = {t.tick: t for t in read_recording(path).ticks}
+    chunks = _tick_messages_by_chunk(path)
+    assert len(chunks) >= 5
+    schema = recording_channels.tick_schema()
+    for msgs in chunks:
+        decode = recording_channels.TickDecoder(schema)
+        for data in msgs:
+            d = decode(data)
+            t = by_tick[d["tick"]]
+            assert _same(d["inputs"], t.inputs) and d["now"] == t.now
+    msgs = max(chunks, key=len)
+    assert len(msgs) > 4
+    decode = recording_channels.TickDecoder(schema)
+    decode(msgs[0])
+    raised = 0
+    for data in msgs[2:]:  # msgs[1] lost
+        try:
+            d = decode(data)
+        except recording_proto.ProtoError:
+            raised += 1
+            continue
+        assert _same(d["inputs"], by_tick[d["tick"]].inputs)  # never another value
+    assert raised == len(msgs) - 2

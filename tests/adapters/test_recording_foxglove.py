@@ -112,7 +112,8 @@ def test_tf_static_and_tf_compose_to_pinocchio_fk_at_the_commanded_q(tmp_path):
     path = tmp_path / "s.mcap"
     record_session(path, 240)
     rec = read_recording(path)
-    q_by_tick = {t.tick: np.array(t.command["position"]) for t in rec.ticks}
+    # format 4 writes the command on the status ticks, which /tf is written on
+    q_by_tick = {t.tick: np.array(t.command["position"]) for t in rec.ticks if t.command}
     target = rec.ticks[TARGET_TICK - 1].inputs["target"]
     fixed, movable = _urdf_joints()
     (root,) = {p for p, _ in fixed | movable} - {c for _, c in fixed | movable}
@@ -180,7 +181,8 @@ def test_tf_holds_the_commanded_pose_at_every_status_tick_and_is_kept_alive(tmp_
     assert np.diff(written).max() <= RATE_HZ  # a reader starting anywhere has a pose in 1 s
     latest, target = None, None
     for k in range(1, ticks + 1):
-        q = np.array(by_tick[k].command["position"])
+        cmd = by_tick[k].command  # format 4: on the status ticks, every status_every-th
+        q = None if cmd is None else np.array(cmd["position"])
         if by_tick[k].inputs["target"] is not None:
             target = by_tick[k].inputs["target"]
         if k in written:

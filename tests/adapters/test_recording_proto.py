@@ -74,7 +74,7 @@ def test_a_tick_round_trips_bit_for_bit(tick, now, pos, vel, flags, measured, al
     inputs = TickInputs(target, twist, jog, m, alive, events)
     data = channels.TickEncoder(N, json_default).encode(tick, now, cmd, inputs)
 
-    back = channels.tick_from_proto(proto.decode(channels.tick_schema(), data))
+    back = channels.TickDecoder(channels.tick_schema())(data)  # a key tick: decodes alone
     assert back["tick"] == tick and bits([back["now"]]) == bits([now])
     assert bits(back["command"]["position"]) == bits(pos)
     assert bits(back["command"]["velocity"]) == bits(vel)
@@ -127,7 +127,7 @@ def test_cut_bytes_raise_a_proto_error():
         1, 0.0, Command(np.ones(N), np.ones(N), True, False), TickInputs()
     )
     with pytest.raises(proto.ProtoError):
-        proto.decode(channels.tick_schema(), data[:-5])
+        proto.decode(channels.tick_schema(), data[: len(data) // 2])  # within the command
 
 
 def test_the_descriptor_set_reads_back_as_the_same_schema():
@@ -176,3 +176,124 @@ def test_statuses_read_back_as_their_json_form():
         assert pb.HasField("lambda") == (want["lambda"] is not None)
         seen.add((want["q_measured"] is None, want["target"] is None))
     assert (True, True) in seen and (False, False) in seen  # nulls and values both covered
+
+
+# --- format 4: predicted ticks ---------------------------------------------------------------
+
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)  # -0.0, subnormals, ...
+finite_vector = st.lists(finite, min_size=N, max_size=N)
+step = st.fixed_dictionaries(
+    {
+        "now": finite,
+        "measured": st.none() | st.tuples(finite_vector, finite),  # (position, received_at)
+        "command": st.booleans(),  # written in full
+        "reset": st.booleans(),  # a new chunk: a key tick
+        "gap": st.integers(0, 2),  # ticks the recorder dropped before this one
+        "flags": st.tuples(st.booleans(), st.booleans()),
+        "vectors": st.tuples(finite_vector, finite_vector),  # command position, velocity
+    }
+)
+
+
+def _signed64(v: int) -> int:
+    v %= 1 << 64
+    return v - (1 << 64) if v >= 1 << 63 else v
+
+
+def _ieee(x: float) -> int:
+    return struct.unpack("<q", struct.pack("<d", x))[0]
+
+
+def _check_sequence(steps: list[dict]) -> None:
+    """Encode `steps` with one `TickEncoder`, decode them with one `TickDecoder` and with
+    google.protobuf: every double comes back with its bits, and the predicted fields are
+    those of the documented predictor, computed here on Python integers."""
+    import binascii
+
+    enc = channels.TickEncoder(N)
+    dec = channels.TickDecoder(channels.tick_schema())
+    tick = 0
+    now_hist: list[int] = []  # IEEE bits since the last key tick (the model of the format)
+    m_hist: list[np.ndarray] = []
+    pending = b""  # the command bytes since the last command written
+    for s in steps:
+        tick += 1 + s["gap"]
+        if s["reset"]:
+            enc.reset()
+        if s["reset"] or s["gap"]:  # a key tick next
+            now_hist, m_hist = [], []
+        pos, vel = (np.array(v) for v in s["vectors"])
+        cmd = Command(pos, vel, *s["flags"])
+        m = None
+        if s["measured"] is not None:
+            m = MeasuredState(np.array(s["measured"][0]), tick, s["measured"][1], 7)
+        data = enc.encode(tick, s["now"], cmd, TickInputs(measured=m), s["command"])
+        back = dec(data)
+        pb = TICK.FromString(data)  # what Foxglove decodes
+        assert back["tick"] == pb.tick == tick
+        assert bits([back["now"]]) == bits([s["now"]])
+        b = _ieee(s["now"])
+        if not now_hist:
+            assert pb.HasField("now") and not pb.HasField("now_delta")
+        else:
+            pred = now_hist[-1] if len(now_hist) == 1 else 2 * now_hist[-1] - now_hist[-2]
+            assert not pb.HasField("now") and pb.now_delta == _signed64(b - pred)
+        now_hist.append(b)
+        pending += bits(pos) + bits(vel) + bytes(s["flags"])
+        if s["command"]:
+            assert bits(back["command"]["position"]) == bits(pos)
+            assert bits(back["command"]["velocity"]) == bits(vel)
+            assert (back["command"]["enabled"], back["command"]["stop_latched"]) == s["flags"]
+            assert back["commands_crc32"] == pb.commands_crc32 == binascii.crc32(pending)
+            pending = b""
+        else:
+            assert back["command"] is None and not pb.HasField("command")
+        got = back["inputs"]["measured"]
+        if m is None:
+            assert got is None and not pb.HasField("measured")
+            continue
+        assert bits(got["position"]) == bits(s["measured"][0])
+        assert bits([got["received_at"]]) == bits([s["measured"][1]])
+        assert pb.measured.received_at_delta == _signed64(_ieee(s["measured"][1]) - b)
+        mb = [_ieee(x) for x in s["measured"][0]]
+        if not m_hist:
+            assert bits(pb.measured.position) == bits(s["measured"][0])
+            assert not pb.measured.position_delta
+        else:
+            p1, p2 = m_hist[-1], m_hist[-2] if len(m_hist) > 1 else m_hist[-1]
+            want = [_signed64(x - (2 * y - z)) for x, y, z in zip(mb, p1, p2, strict=True)]
+            assert list(pb.measured.position_delta) == want and not pb.measured.position
+        m_hist.append(mb)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(step, min_size=1, max_size=25))
+def test_predicted_ticks_round_trip_bit_for_bit(steps):
+    """Any finite doubles (-0.0, subnormals, the largest, sign changes between ticks), key
+    ticks and dropped ticks anywhere, commands written or not."""
+    _check_sequence(steps)
+
+
+def test_a_smooth_drive_state_and_odd_bit_patterns_round_trip_bit_for_bit():
+    """A smooth trajectory through 0 (the predictor's usual case, with sign changes) and
+    the bit patterns no drive sends (NaN payloads, infinities) round trip too: the
+    prediction is integer arithmetic on the bits."""
+    rng = np.random.default_rng(15)
+    t = np.arange(300) * 0.002
+    q = 0.4 * np.sin(2 * np.pi * 0.5 * t[:, None] + rng.uniform(0, 6, N))
+    q[::37] += rng.normal(0, 1e-3, (len(t[::37]), N))  # jumps
+    odd = struct.unpack("<d", struct.pack("<Q", 0x7FF8_0000_DEAD_BEEF))[0]
+    q[150] = [odd, math.inf, -math.inf, -0.0, 5e-324, -5e-324, 1.7e308, *q[150, 7:]]
+    steps = [
+        {
+            "now": 1e5 + float(tk) + rng.normal(0, 1e-5),
+            "measured": (list(qk), 1e5 + float(tk) - 1e-4),
+            "command": k % 10 == 0,
+            "reset": k % 125 == 0,
+            "gap": 0,
+            "flags": (True, False),
+            "vectors": (list(qk), list(-qk)),
+        }
+        for k, (tk, qk) in enumerate(zip(t, q, strict=True))
+    ]
+    _check_sequence(steps)

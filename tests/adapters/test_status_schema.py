@@ -149,7 +149,7 @@ def test_a_field_added_to_the_status_reaches_its_json_the_api_model_and_the_sche
     validate(d, schema)
 
 
-def test_a_new_recording_is_version_3_with_the_derived_status_schema(tmp_path):
+def test_a_new_recording_is_version_4_with_the_derived_status_schema(tmp_path):
     """The status channel's protobuf schema is the one derived from `Status`, and what it
     reads back is the JSON form, valid against the derived JSON Schema."""
     from mcap.reader import make_reader
@@ -167,7 +167,7 @@ def test_a_new_recording_is_version_3_with_the_derived_status_schema(tmp_path):
     assert by_topic[TOPICS["status"]].encoding == "protobuf"
     assert by_topic[TOPICS["status"]].data == descriptor_set(status_schema())
     rec = read_recording(path)
-    assert FORMAT_VERSION == 3 and rec.session["format_version"] == 3
+    assert FORMAT_VERSION == 4 and rec.session["format_version"] == 4
     schema = status_json_schema()
     for t in rec.ticks:  # a simulated session records every tick's status
         validate(t.status, schema)

@@ -1,7 +1,7 @@
 """Session recording to MCAP: every controller tick, in a writer thread; and reading it back.
 
-The one adapter around the `mcap` library. One file per session; format 3 writes `/cram/tick`
-and `/cram/status` in protobuf (`cram_teleop.adapters.recording_channels`) and the rare
+The one adapter around the `mcap` library. One file per session; format 4 (3 before) writes
+`/cram/tick` and `/cram/status` in protobuf (`cram_teleop.adapters.recording_channels`) and the rare
 channels in JSON with JSON Schemas, so Foxglove opens a file as it is (``encoding="json"``:
 format 2, all JSON). Channels (docs/research.md has the full format):
 
@@ -13,7 +13,10 @@ format 2, all JSON). Channels (docs/research.md has the full format):
 ``/cram/tick``         per tick: the tick time ``now``, the `TickInputs` the controller
                        consumed (new target / twist / joint jog with receive time and source,
                        measured state, drive liveliness, events): what replay feeds back; and
-                       the command it produced (position, velocity, flags)
+                       the command it produced (position, velocity, flags); format 4: the
+                       command only on the ticks with a status, with a CRC-32 of the
+                       commands since the one before, and the time and measured position
+                       predicted from the ticks before (lossless, `TickEncoder`)
 ``/cram/status``       every `status_every` ticks and at every change (format 2: every
                        tick): `Status.to_json` (target, q, pose, all measures, λ, errors,
                        code); non-finite numbers become ``null``; its schema is derived
@@ -24,7 +27,8 @@ format 2, all JSON). Channels (docs/research.md has the full format):
 ``/cram/environment``  the environment in force (name, URDF text; null without one) at
                        the start of each file and after every change, with its
                        ``environment_version``
-``/cram/recorder``     a few times a second and at the end: ticks written, dropped, flushed
+``/cram/recorder``     a few times a second and at the end: ticks written, dropped, flushed;
+                       format 4: the CRC-32 of the commands after the last one written
 ``/tf_static``         format 3, once at the start of each file: the constant link transforms
                        (fixed joints) and ``ee`` (``foxglove.FrameTransforms``, protobuf)
 ``/tf``                format 3, every `status_every` ticks while the commanded q or the
@@ -43,7 +47,9 @@ NumPy reference tick it was recorded with, so that both stay bit-exact.
 
 Floats are written as their 8 bytes (protobuf `double`; format 2: Python's `json` shortest
 repr), so every value read back is the same float, bit for bit: the basis of bit-exact replay.
-The encodings and schemas are in `cram_teleop.adapters.recording_format` (JSON) and
+Format 4 keeps that: the predicted fields are integer differences of the doubles' bits,
+and the first tick of each chunk (a key tick) writes them as doubles, so a chunk decodes on
+its own. The encodings and schemas are in `cram_teleop.adapters.recording_format` (JSON) and
 `recording_channels` (protobuf; the status from the `Status` object: `recording_status`),
 the MCAP writing in `recording_mcap`, the reading in `cram_teleop.adapters.recording_reader`
 (the JSON ones and the reading re-exported here).
@@ -194,7 +200,7 @@ class SessionRecorder:
             [bytes]; None: never. Must be at least `max_file_bytes`.
         max_file_chunks: a file that has this many chunks is closed the same way: what
             bounds the writer's in-memory chunk index (`DEFAULT_MAX_FILE_CHUNKS`).
-        encoding: "protobuf" (format version 3: `/cram/tick` and `/cram/status` in
+        encoding: "protobuf" (format version 4: `/cram/tick` and `/cram/status` in
             protobuf) or "json" (format version 2, every message JSON, a status every tick).
         status_every: format 3 writes a status every this many ticks and at every change
             of code, activity, mode or flags (`DEFAULT_STATUS_EVERY`); 1: every tick.
@@ -238,6 +244,8 @@ class SessionRecorder:
         self._max_file_chunks = int(max_file_chunks)
         self._file_chunks = 0  # chunks the writer has closed in the current file
         self._open_chunk_bytes = 0  # bytes of the chunk being built
+        self._key_next = True  # the next tick starts a chunk: a key tick
+        self._last_command_written = True  # the newest tick's command is in the file
         self._max_total_bytes = max_total_bytes
         self._last_config: ControllerConfig | None = None
         self._last_tick = 0
@@ -309,6 +317,7 @@ class SessionRecorder:
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         self._file_chunks = self._open_chunk_bytes = 0
         self._prev_key = None  # a new file starts with a status
+        self._tick_encoder.reset(file=True)  # and a key tick, the commands' CRC from 0
         self._writer = new_writer(self._file, self._chunk_bytes, protobuf=self._proto)
         self._writer.start(profile="", library="cram-teleop recorder")
         self._add_message = MessageAppender(self._writer).add
@@ -390,11 +399,16 @@ class SessionRecorder:
             os.fsync(self._file.fileno())
         self._file.close()
 
+    def _file_full(self) -> bool:
+        """The current file has reached max_file_bytes or max_file_chunks."""
+        full_bytes = self._max_file_bytes is not None and self._file.tell() >= self._max_file_bytes
+        return full_bytes or self._file_chunks >= self._max_file_chunks
+
     def _rotate_if_full(self) -> None:
         """Writer thread: go on in a new file once this one has reached max_file_bytes or
-        max_file_chunks."""
-        full_bytes = self._max_file_bytes is not None and self._file.tell() >= self._max_file_bytes
-        if not full_bytes and self._file_chunks < self._max_file_chunks:
+        max_file_chunks, after a tick whose command is in the file (format 4 writes it on
+        the tick before a new file, so each part ends with its last command)."""
+        if not self._last_command_written or not self._file_full():
             return
         self._finish_file()
         self.path = new_session_path(self.path.parent)
@@ -478,6 +492,7 @@ class SessionRecorder:
         if self._open_chunk_bytes > self._chunk_bytes:  # the writer has just closed the chunk
             self._file_chunks += 1
             self._open_chunk_bytes = 0
+            self._key_next = True
 
     def _flush(self) -> None:
         """Close the chunk being built (if any) and flush the file."""
@@ -485,6 +500,7 @@ class SessionRecorder:
         if self._open_chunk_bytes:
             self._file_chunks += 1
             self._open_chunk_bytes = 0
+            self._key_next = True
 
     def _write_item(self, item: tuple) -> None:
         if item[0] != "tick":
@@ -494,8 +510,15 @@ class SessionRecorder:
         ns = self._log_ns(status.time)
         k = status.tick
         if self._proto:
-            self._write("tick", ns, k, self._tick_encoder.encode(k, status.time, cmd, inputs))
-            if self._status_due(status):
+            encoder = self._tick_encoder
+            if self._key_next:  # a new chunk starts with a key tick: it decodes on its own
+                encoder.reset()
+                self._key_next = False
+            due = self._status_due(status)  # format 4: the command only with a status ...
+            last = self._file_full()  # ... and on the last tick of a file
+            self._write("tick", ns, k, encoder.encode(k, status.time, cmd, inputs, due or last))
+            self._last_command_written = due or last
+            if due:
                 self._write("status", ns, k, self._encode_status(status))
             # the 3D panel's link poses: 50 Hz at 500 Hz while moving, 1 Hz at rest
             if k % self._status_every == 0 and self._tf.due(k, cmd.position, status.target):
@@ -561,6 +584,9 @@ class SessionRecorder:
             "write_errors": self.write_errors,
             "final": final,
         }
+        if self._proto:  # the commands after the last one written, for replay to check
+            msg["commands_crc32"] = self._tick_encoder.crc
+            msg["commands_through_tick"] = self._last_tick
         try:
             self._write("recorder", self._last_ns, 0, msg)  # in time order with the ticks
             self._flush()

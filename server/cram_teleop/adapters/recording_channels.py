@@ -1,12 +1,15 @@
-"""The recording's protobuf channels (format version 3): `/cram/tick` and `/cram/status`.
+"""The recording's protobuf channels (formats 3 and 4): `/cram/tick` and `/cram/status`.
 
 `tick_schema` is what replay feeds back (the tick's time and `TickInputs`) and the command;
 `status_schema` is derived from `Status` (`status_wire`), as its JSON Schema is. `TickEncoder`
 writes a tick with precomputed tags: the fixed part (tick, time, command, measured state) is a
-few ``struct.pack`` and ``ndarray.tobytes`` calls; the rare parts (a new target, a jog,
-events) go through the compiled generic encoders of `cram_teleop.adapters.recording_proto`.
-`tick_from_proto` and `status_from_proto` turn decoded messages into the dicts of formats 1
-and 2, which replay and the research tools read.
+few ``struct.pack``, ``ndarray.tobytes`` and NumPy integer operations; the rare parts (a new
+target, a jog, events) go through the compiled generic encoders of
+`cram_teleop.adapters.recording_proto`. Format 4 writes the command only on the ticks it is
+told to (the status ticks) with a CRC-32 of those between, and the time and measured
+position as the error of a prediction from the ticks before, bit for bit (`TickEncoder`);
+`TickDecoder` reads them back in file order. `tick_from_proto` and `status_from_proto` turn
+decoded messages into the dicts of formats 1 and 2, which replay and the research tools read.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import json
 import operator
 import struct
 import typing
+import zlib
 from collections.abc import Callable
 from enum import Enum
 from typing import Any
@@ -27,6 +31,7 @@ from cram_teleop.adapters.recording_proto import (
     Message,
     ProtoError,
     Schema,
+    decode,
     field_encoder,
     tag,
     varint,
@@ -35,7 +40,11 @@ from cram_teleop.control.messages import Command, TickInputs
 from cram_teleop.control.status import Shape, Status, status_wire
 
 __all__ = [
+    "TickDecoder",
     "TickEncoder",
+    "bits_float",
+    "commands_crc32",
+    "float_bits",
     "status_change_key",
     "status_from_proto",
     "status_row_keys",
@@ -43,6 +52,7 @@ __all__ = [
     "status_to_proto",
     "tick_from_proto",
     "tick_schema",
+    "wrap64",
 ]
 
 
@@ -65,6 +75,8 @@ _TICK_MESSAGES = (
         ("twist", 7, "Twist"),
         ("joint_jog", 8, "JointJog"),
         ("events", 9, "Event", True),
+        ("now_delta", 10, "sfixed64"),
+        ("commands_crc32", 11, "int64"),
     ),
     _msg(
         "Command",
@@ -79,6 +91,8 @@ _TICK_MESSAGES = (
         ("seq", 2, "sfixed64"),
         ("received_at", 3, "double"),
         ("flags", 4, "sfixed64"),
+        ("position_delta", 5, "sfixed64", True),
+        ("received_at_delta", 6, "sfixed64"),
     ),
     _msg(
         "Target",
@@ -181,11 +195,65 @@ def _f8(a) -> bytes:
     return np.ascontiguousarray(a, dtype="<f8").tobytes()
 
 
+_I8 = np.dtype("<i8")
+_PACK_F = struct.Struct("<d").pack
+_UNPACK_F = struct.Struct("<d").unpack
+_PACK_I = struct.Struct("<q").pack
+_UNPACK_I = struct.Struct("<q").unpack
+_HALF, _MASK = 1 << 63, (1 << 64) - 1
+
+
+def float_bits(x: float) -> int:
+    """The IEEE 754 bits of the double `x` as a signed 64-bit integer."""
+    return _UNPACK_I(_PACK_F(x))[0]
+
+
+def bits_float(b: int) -> float:
+    """The double whose IEEE 754 bits are the signed 64-bit integer `b`."""
+    return _UNPACK_F(_PACK_I(b))[0]
+
+
+def wrap64(v: int) -> int:
+    """`v` modulo 2**64 as a signed 64-bit integer (what int64 arithmetic gives)."""
+    return ((v + _HALF) & _MASK) - _HALF
+
+
+def commands_crc32(cmd: Command, crc: int = 0) -> int:
+    """CRC-32 (`zlib.crc32`) of one command, continuing `crc`: its position's and velocity's
+    little-endian doubles, then one byte each for ``enabled`` and ``stop_latched``. Format 4
+    writes the CRC of every command since the last one it wrote in full (`TickEncoder`)."""
+    crc = zlib.crc32(_f8(cmd.position), crc)
+    crc = zlib.crc32(_f8(cmd.velocity), crc)
+    return zlib.crc32(_FLAG_BYTES[bool(cmd.enabled), bool(cmd.stop_latched)], crc)
+
+
+_FLAG_BYTES = {(e, s): bytes((e, s)) for e in (0, 1) for s in (0, 1)}
+
+
 class TickEncoder:
     """Encodes `/cram/tick` messages for a robot of `n` joints (the layout of `tick_schema`).
 
-    A tick with only a command and (maybe) a measured state costs a few ``struct.pack`` and
-    ``tobytes`` calls; a new target, jog or events go through `encode`.
+    Format 4 (lossless, a message per tick; docs/research.md, "/cram/tick"):
+
+    - the command in full only when `encode` is told so (``command=True``: the recorder's
+      status ticks), with ``commands_crc32``, the CRC-32 of every command since the one
+      written before (`commands_crc32`, this tick's included); on the other ticks nothing
+      of the command (replay recomputes it and checks the CRC);
+    - ``now`` and the measured position predicted by linear extrapolation of their IEEE bit
+      patterns as 64-bit integers (``2 b[k-1] - b[k-2]``, wrapping), the prediction's
+      error written instead (``now_delta``, ``measured.position_delta``: sfixed64, whose
+      high bytes are zero while the values move smoothly, which zstd packs); integer
+      arithmetic on the bits, so every double (-0.0, subnormals, inf, NaN payloads) comes
+      back bit for bit on any machine; ``measured.received_at`` as its bits minus those of
+      ``now`` (``received_at_delta``);
+    - a key tick (the first after `reset`: the recorder resets at each new chunk, so every
+      chunk decodes on its own; and the first after a tick not encoded, so a predicted tick
+      always follows the tick it is predicted from) writes ``now`` and the measured
+      position as doubles.
+
+    A tick with only a command and (maybe) a measured state costs a few ``struct.pack``,
+    ``tobytes`` and NumPy integer operations; a new target, jog or events go through the
+    generic encoders. The decoder is `TickDecoder`.
 
     Args:
         n: joints.
@@ -204,60 +272,93 @@ class TickEncoder:
         self._flags = {
             (e, s): bytes((0x18, e, 0x20, s)) for e in (0, 1) for s in (0, 1)
         }  # fields 3, 4 (bool, varint)
+        self._crc_tag = tag(11, 0)
         inner_meas = 1 + len(vec) + 8 * n + 3 * 9
-        self._meas_head = tag(4, 2) + varint(inner_meas) + tag(1, 2) + vec
-        self._meas_tail = struct.Struct("<BqBdBq")  # seq (2), received_at (3), flags (4)
-        self._head = struct.Struct("<BqBd")  # tick (1, sfixed64), now (2, double)
+        self._meas_raw = tag(4, 2) + varint(inner_meas) + tag(1, 2) + vec  # position
+        self._meas_delta = tag(4, 2) + varint(inner_meas) + tag(5, 2) + vec  # position_delta
+        # seq (2), received_at_delta (6), flags (4)
+        self._meas_tail = struct.Struct("<BqBqBq")
+        self._head_raw = struct.Struct("<BqBd")  # tick (1, sfixed64), now (2, double)
+        self._head_delta = struct.Struct("<BqBq")  # tick (1), now_delta (10, sfixed64)
         self._alive = {True: b"\x28\x01", False: b"\x28\x00", None: b""}
         self._encoders = {
             f.name: field_encoder(self._schema, f) for f in self._schema.messages["Tick"].fields
         }
+        self.crc = 0
+        """CRC-32 of the commands encoded since the last one written in full."""
+        self.reset(file=True)
 
-    def encode(self, tick: int, now: float, cmd: Command, inputs: TickInputs) -> bytes:
-        """The `/cram/tick` message of one tick (`tick`, its time `now` [s])."""
+    def reset(self, file: bool = False) -> None:
+        """The next tick is a key tick (``now`` and the measured position as doubles);
+        `file`: also restart the commands' CRC (a new file)."""
+        self._now_prev = self._now_pred = None
+        self._m_prev = self._m_pred = None  # int64 arrays (n,)
+        self._tick = None  # the tick encoded last
+        if file:
+            self.crc = 0
+
+    def encode(
+        self, tick: int, now: float, cmd: Command, inputs: TickInputs, command: bool = True
+    ) -> bytes:
+        """The `/cram/tick` message of one tick (`tick`, its time `now` [s]); `command`:
+        write the command in full (and the CRC since the last one written)."""
         position, velocity, shape = cmd.position, cmd.velocity, self._shape
         if position.shape != shape or velocity.shape != shape:
             raise ProtoError(f"command of {position.shape} joints, expected {self._n}")
-        head = self._head.pack(0x09, tick, 0x11, now)
-        flags = self._flags[bool(cmd.enabled), bool(cmd.stop_latched)]
+        if self._tick is None or tick != self._tick + 1:  # the first, or after dropped ticks
+            self.reset()
+        self._tick = tick
+        nb = float_bits(now)
+        if self._now_pred is None:
+            head = self._head_raw.pack(0x09, tick, 0x11, now)
+            self._now_pred = nb
+        else:
+            head = self._head_delta.pack(0x09, tick, 0x51, wrap64(nb - self._now_pred))
+            self._now_pred = wrap64(2 * nb - self._now_prev)
+        self._now_prev = nb
+        pb, vb = _f8(position), _f8(velocity)
+        flags = bool(cmd.enabled), bool(cmd.stop_latched)
+        crc = zlib.crc32(_FLAG_BYTES[flags], zlib.crc32(vb, zlib.crc32(pb, self.crc)))
+        if command:
+            parts = [
+                head,
+                self._cmd_head,
+                pb,
+                self._cmd_vel,
+                vb,
+                self._flags[flags],
+                self._crc_tag,
+                varint(crc),
+            ]
+            self.crc = 0
+        else:
+            parts = [head]
+            self.crc = crc
         m = inputs.measured
-        rare = (
-            inputs.target is not None
-            or inputs.twist is not None
-            or inputs.joint_jog is not None
-            or inputs.events
-        )
-        if m is not None and not rare and m.position.shape == shape:  # the loop's every tick
-            return b"".join(
-                (
-                    head,
-                    self._cmd_head,
-                    _f8(position),
-                    self._cmd_vel,
-                    _f8(velocity),
-                    flags,
-                    self._meas_head,
-                    _f8(m.position),
-                    self._meas_tail.pack(0x11, m.seq, 0x19, m.received_at, 0x21, m.flags),
-                    self._alive[inputs.drive_alive],
-                )
-            )
-        parts = [head, self._cmd_head, _f8(position), self._cmd_vel, _f8(velocity), flags]
         if m is not None:
             if m.position.shape == shape:
-                parts += (
-                    self._meas_head,
-                    _f8(m.position),
-                    self._meas_tail.pack(0x11, m.seq, 0x19, m.received_at, 0x21, m.flags),
-                )
+                parts.append(self._measured(m, nb))
             else:  # never from the loop (the drive guard checks the shape): still recorded
                 parts.append(self._generic("measured", _measured_json(m)))
+                self._m_prev = self._m_pred = None
         parts.append(self._alive[inputs.drive_alive])
         if inputs.target is not None or inputs.twist is not None or inputs.joint_jog is not None:
             parts.append(self._rare_inputs(inputs))
         if inputs.events:
             parts.append(self._generic("events", [self._event(e) for e in inputs.events]))
         return b"".join(parts)
+
+    def _measured(self, m, now_bits: int) -> bytes:
+        b = np.array(m.position, dtype=_F8).view(_I8)  # a copy: kept for the next tick
+        if self._m_pred is None:
+            body = self._meas_raw + b.tobytes()  # the doubles' own bytes
+            self._m_pred = b
+        else:
+            body = self._meas_delta + (b - self._m_pred).tobytes()  # int64: wraps
+            self._m_pred = (b << 1) - self._m_prev
+        self._m_prev = b
+        ra = wrap64(float_bits(m.received_at) - now_bits)
+        return body + self._meas_tail.pack(0x11, m.seq, 0x31, ra, 0x21, m.flags)
 
     def _generic(self, name: str, value) -> bytes:
         return self._encoders[name](value)
@@ -303,10 +404,71 @@ def _measured_json(m) -> dict:
     }
 
 
+class TickDecoder:
+    """Decodes the `/cram/tick` messages of one file, in file order (formats 3 and 4): a
+    format-4 tick's predicted fields (`TickEncoder`) need the ticks before it since the
+    last key tick. Calling it gives `tick_from_proto`'s dict.
+
+    Args:
+        schema: the file's tick schema (`recording_proto.schema_from_descriptor_set`).
+
+    Raises (when called):
+        ProtoError: the bytes do not decode, or a predicted field comes without the key
+            tick before it (a message lost): the ticks up to the next key tick raise too.
+    """
+
+    def __init__(self, schema: Schema) -> None:
+        self._schema = schema
+        self._now_prev = self._now_pred = None
+        self._m_prev = self._m_pred = None
+        self._tick = None  # the tick decoded last
+
+    def __call__(self, data: bytes) -> dict:
+        d = decode(self._schema, data)
+        delta, tick = d.get("now_delta"), d["tick"]
+        follows = self._tick is not None and tick == self._tick + 1
+        self._tick = None  # until this one has decoded
+        if d["now"] is not None:  # a key tick, or format 3
+            nb = float_bits(d["now"])
+            self._now_pred = nb
+        elif delta is not None and self._now_pred is not None and follows:
+            nb = wrap64(delta + self._now_pred)
+            d["now"] = bits_float(nb)
+            self._now_pred = wrap64(2 * nb - self._now_prev)
+        else:  # a message lost before it (or cut): nothing decodes until the next key tick
+            self._now_prev = self._now_pred = self._m_prev = self._m_pred = None
+            raise ProtoError("a predicted tick without the tick it is predicted from")
+        self._now_prev = nb
+        m = d.get("measured")
+        if m is not None:
+            self._measured(m, nb)
+        self._tick = tick
+        return tick_from_proto(d)
+
+    def _measured(self, m: dict, now_bits: int) -> None:
+        r = m.pop("position_delta", None)
+        if r:
+            if self._m_pred is None or len(r) != len(self._m_pred):
+                self._m_prev = self._m_pred = None
+                raise ProtoError("a measured position_delta without the key tick before it")
+            b = np.array(r, dtype=_I8) + self._m_pred  # wraps as the encoder's did
+            m["position"] = b.view(_F8).tolist()
+            self._m_pred = (b << 1) - self._m_prev
+        else:  # as written (a key tick, format 3)
+            b = np.array(m["position"], dtype=_F8).view(_I8)
+            self._m_pred = b if len(b) else None
+        self._m_prev = b if self._m_pred is not None else None
+        ra = m.pop("received_at_delta", None)
+        if m["received_at"] is None and ra is not None:
+            m["received_at"] = bits_float(wrap64(ra + now_bits))
+
+
 def tick_from_proto(d: dict) -> dict:
     """A decoded `/cram/tick` message in the JSON form of formats 1 and 2: ``{"tick",
     "now", "inputs": {...}, "command": {...}}`` (`recording_format.tick_inputs_from_json`
-    reads its "inputs")."""
+    reads its "inputs"), and ``"commands_crc32"`` (format 4; None before). Format 4's
+    predicted fields are rebuilt by `TickDecoder` (which calls this); a format-4 tick
+    without its command has ``"command"`` None."""
     events = [
         {
             "kind": e["kind"],
@@ -324,7 +486,13 @@ def tick_from_proto(d: dict) -> dict:
         "drive_alive": d["drive_alive"],
         "events": events,
     }
-    return {"tick": d["tick"], "now": d["now"], "inputs": inputs, "command": d["command"]}
+    return {
+        "tick": d["tick"],
+        "now": d["now"],
+        "inputs": inputs,
+        "command": d["command"],
+        "commands_crc32": d.get("commands_crc32"),
+    }
 
 
 status_change_key = operator.attrgetter(

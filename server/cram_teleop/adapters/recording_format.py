@@ -44,13 +44,16 @@ __all__ = [
 ]
 
 FORMAT = "cram-teleop-session"
-FORMAT_VERSION = 3
-"""Version 3: ``/cram/tick`` and ``/cram/status`` are protobuf (schemas in
-`cram_teleop.adapters.recording_channels`, encoding in `recording_proto`), and a status is
-written every few ticks and at every change (replay recomputes the rest); they read back as
-the same dicts as before. Version 2:
-the ``/cram/status`` JSON Schema is generated from `Status`; its messages are as in version
-1. Files of all three versions read and replay."""
+FORMAT_VERSION = 4
+"""Version 4: ``/cram/tick`` writes the command only on the ticks with a status (and a
+CRC-32 of the commands of the ticks between), the time and the measured position as the
+error of a prediction from the ticks before (`recording_channels.TickEncoder`, lossless);
+the other channels are as in version 3. Version 3: ``/cram/tick`` and ``/cram/status`` are
+protobuf (schemas in `cram_teleop.adapters.recording_channels`, encoding in
+`recording_proto`), and a status is written every few ticks and at every change (replay
+recomputes the rest); they read back as the same dicts as before. Version 2: the
+``/cram/status`` JSON Schema is generated from `Status`; its messages are as in version 1.
+Files of all four versions read and replay."""
 TOPICS = {
     "session": "/cram/session",
     "config": "/cram/config",
@@ -372,6 +375,8 @@ SCHEMAS: dict[str, dict] = {
             "queue_high_water": {"type": "integer"},
             "write_errors": {"type": "integer"},
             "final": {"type": "boolean"},
+            "commands_crc32": {"type": "integer"},
+            "commands_through_tick": {"type": "integer"},
         }
     ),
 }

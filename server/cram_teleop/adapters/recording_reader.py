@@ -2,7 +2,9 @@
 a kill) and `iter_messages`. Format in `cram_teleop.adapters.recording_format`; version 1
 and 2 files read alike (version 2 changed only the status schema's text); version 3's
 protobuf messages (`cram_teleop.adapters.recording_channels`) are decoded with the schemas in
-the file into the same dicts."""
+the file into the same dicts; version 4's ticks (the command only on status ticks, the time
+and measured position predicted) are rebuilt in file order by
+`recording_channels.TickDecoder`."""
 
 from __future__ import annotations
 
@@ -25,13 +27,22 @@ __all__ = ["RecordedTick", "Recording", "iter_messages", "read_recording"]
 @dataclasses.dataclass
 class RecordedTick:
     """One recorded tick: the decoded "inputs" and "command" of `/cram/tick`, and
-    `/cram/status` (None on the ticks a version-3 file has no status for)."""
+    `/cram/status` (None on the ticks a version-3 or 4 file has no status for).
+
+    Attributes:
+        command: None on the ticks a version-4 file wrote no command for (all but its
+            status ticks; replay recomputes it).
+        commands_crc32: version 4, on the ticks with a command: the CRC-32 of the commands
+            of every tick since the previous tick with a command, this one's included
+            (`recording_channels.commands_crc32`); None otherwise.
+    """
 
     tick: int
     now: float
     inputs: dict
     command: dict | None = None
     status: dict | None = None
+    commands_crc32: int | None = None
 
 
 @dataclasses.dataclass
@@ -85,8 +96,8 @@ def _decoder(schema: Schema | None, topic: str):
         s = recording_proto.schema_from_descriptor_set(schema.data, schema.name)
     except recording_proto.ProtoError:
         return None
-    if topic == TOPICS["tick"]:
-        return lambda data: recording_channels.tick_from_proto(recording_proto.decode(s, data))
+    if topic == TOPICS["tick"]:  # stateful: format 4 predicts from the ticks before
+        return recording_channels.TickDecoder(s)
     if topic == TOPICS["status"]:
         return lambda data: recording_channels.status_from_proto(recording_proto.decode(s, data))
     return lambda data: recording_proto.decode(s, data)
@@ -177,6 +188,7 @@ def read_recording(path: str | Path) -> Recording:
         elif key == "tick":
             t = ticks.setdefault(msg["tick"], RecordedTick(msg["tick"], msg["now"], {}))
             t.now, t.inputs, t.command = msg["now"], msg["inputs"], msg["command"]
+            t.commands_crc32 = msg.get("commands_crc32")
         elif key == "status":
             t = ticks.setdefault(msg["tick"], RecordedTick(msg["tick"], msg["time"], {}))
             t.status = msg
@@ -194,12 +206,11 @@ def read_recording(path: str | Path) -> Recording:
             f"software reads ({FORMAT_VERSION})"
         )
     # versions 1, 2: a tick is complete with both its messages (a kill can separate the two);
-    # version 3: its tick message is the tick (a status is written only on some)
+    # versions 3, 4: its tick message is the tick (a status is written only on some; version
+    # 4: a command too); a status-only entry has empty inputs
     need_status = session.get("format_version", 0) < 3
     ordered = [
-        ticks[k]
-        for k in sorted(ticks)
-        if ticks[k].command is not None and (ticks[k].status or not need_status)
+        ticks[k] for k in sorted(ticks) if ticks[k].inputs and (ticks[k].status or not need_status)
     ]
     return Recording(
         path, session, configs, ordered, stats, state["truncated"], n, events, environments

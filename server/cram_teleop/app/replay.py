@@ -6,6 +6,12 @@ configuration and initial joint vector, gives it each tick's recorded `TickInput
 recorded `now`, and compares what it commands with what was recorded. With the same code
 the difference is 0, bit for bit; after a change to the controller, the report says where
 and by how much the behaviour moved.
+
+A version-4 file has the command of its status ticks only: replay compares those in full and,
+on each, the CRC-32 of every replayed command since the one before with the CRC recorded
+there (and the commands after the last one with the CRC of the last `/cram/recorder`
+message), so every tick's command is still checked bit for bit; the differences in size are
+those of the status ticks.
 """
 
 from __future__ import annotations
@@ -31,13 +37,15 @@ class ReplayReport:
     Attributes:
         file: the recording.
         ticks: ticks replayed.
-        max_position_diff: largest |commanded position - recorded| [m or rad].
+        max_position_diff: largest |commanded position - recorded| [m or rad] (of the
+            ticks with a recorded command: `commands_compared`).
         max_velocity_diff: largest |commanded velocity - recorded| [m/s or rad/s].
         max_lambda_diff: largest |λ - recorded λ| [m²].
         worst_tick: tick of the largest position difference (None if all 0).
         flag_mismatches: ticks whose enabled / stop flags differ.
         code_mismatches: ticks whose status code differs (of those with a recorded status).
-        bit_exact: every command's position and velocity has the same bits as recorded.
+        bit_exact: every command's position and velocity has the same bits as recorded
+            (format 4: those written, and the CRC-32s of the others).
         missing_ticks: tick numbers absent from the file (dropped by the recorder); replay
             stops at the first, since the controller's state after it is unknown.
         truncated: the file was cut short (a killed writer).
@@ -45,6 +53,11 @@ class ReplayReport:
         warnings: anything else worth knowing (robot description differs, ...).
         clearance_mismatches: recorded statuses whose clearance (its least distance) differs
             from the replayed one (the recorded environments are put in force again).
+        commands_compared: ticks whose recorded command was compared in full (every tick
+            before format 4; the status ticks in format 4).
+        crc_mismatches: format 4: recorded CRC-32s of the commands between those written in
+            full that the replayed commands do not give (0 when all match).
+        crc_checked: such CRCs compared (what `bit_exact` rests on between status ticks).
     """
 
     file: str
@@ -61,6 +74,9 @@ class ReplayReport:
     config_changes: int
     warnings: list[str]
     clearance_mismatches: int = 0
+    commands_compared: int = 0
+    crc_mismatches: int = 0
+    crc_checked: int = 0
 
 
 def robot_for(recording: Recording) -> tuple[Robot, list[str]]:
@@ -109,6 +125,7 @@ def replay_recording(recording: Recording) -> ReplayReport:
         config_from_json,
         tick_inputs_from_json,
     )
+    from cram_teleop.adapters.recording_channels import commands_crc32
     from cram_teleop.control.controller import Controller
 
     if not recording.configs:
@@ -138,6 +155,11 @@ def replay_recording(recording: Recording) -> ReplayReport:
     dp = dv = dl = 0.0
     worst, worst_dp = None, 0.0
     flags = codes = changes = clearances = 0
+    compared = crc_bad = crc_checked = 0
+    crc = 0  # of the replayed commands since the last recorded one (format 4)
+    stats = recording.stats or {}
+    tail_tick = stats.get("commands_through_tick")  # the last statistics' CRC covers ...
+    predicted = recording.session.get("format_version", 0) >= 4  # commands on status ticks
     exact = True
     n = 0
     for rec in recording.ticks:
@@ -147,20 +169,31 @@ def replay_recording(recording: Recording) -> ReplayReport:
             controller.replace_environment(rec.now, _checker(robot, recording, env, warnings))
         cmd, status = controller.tick(rec.now, tick_inputs_from_json(rec.inputs), detail=True)
         n += 1
-        want_p = np.asarray(rec.command["position"], dtype=float)
-        want_v = np.asarray(rec.command["velocity"], dtype=float)
-        e_p = float(np.max(np.abs(cmd.position - want_p)))
-        e_v = float(np.max(np.abs(cmd.velocity - want_v)))
-        if e_p > worst_dp:
-            worst, worst_dp = rec.tick, e_p
-        dp, dv = max(dp, e_p), max(dv, e_v)
-        exact &= cmd.position.tobytes() == want_p.tobytes()
-        exact &= cmd.velocity.tobytes() == want_v.tobytes()
-        if (cmd.enabled, cmd.stop_latched) != (
-            rec.command["enabled"],
-            rec.command["stop_latched"],
-        ):
-            flags += 1
+        if predicted:
+            crc = commands_crc32(cmd, crc)
+            if rec.commands_crc32 is not None:
+                crc_checked += 1
+                crc_bad += crc != rec.commands_crc32
+                crc = 0
+            elif rec.tick == tail_tick and "commands_crc32" in stats:  # ... up to its tick
+                crc_checked += 1
+                crc_bad += crc != stats["commands_crc32"]
+        if rec.command is not None:  # format 4: only on the status ticks
+            compared += 1
+            want_p = np.asarray(rec.command["position"], dtype=float)
+            want_v = np.asarray(rec.command["velocity"], dtype=float)
+            e_p = float(np.max(np.abs(cmd.position - want_p)))
+            e_v = float(np.max(np.abs(cmd.velocity - want_v)))
+            if e_p > worst_dp:
+                worst, worst_dp = rec.tick, e_p
+            dp, dv = max(dp, e_p), max(dv, e_v)
+            exact &= cmd.position.tobytes() == want_p.tobytes()
+            exact &= cmd.velocity.tobytes() == want_v.tobytes()
+            if (cmd.enabled, cmd.stop_latched) != (
+                rec.command["enabled"],
+                rec.command["stop_latched"],
+            ):
+                flags += 1
         st = rec.status  # None on the ticks a version-3 file wrote no status for
         if st is not None:
             codes += st["code"] != status.code.value
@@ -191,12 +224,15 @@ def replay_recording(recording: Recording) -> ReplayReport:
         worst,
         flags,
         codes,
-        exact and flags == 0,
+        exact and flags == 0 and crc_bad == 0,
         len(missing),
         recording.truncated,
         changes,
         warnings,
         clearances,
+        compared,
+        crc_bad,
+        crc_checked,
     )
 
 
@@ -227,6 +263,7 @@ def run(args: argparse.Namespace) -> int:
         and report.max_velocity_diff <= args.tolerance
         and report.flag_mismatches == 0
         and report.ticks > 0
+        and (report.crc_mismatches == 0 or args.tolerance > 0)  # a CRC has no size
     )
     if args.json:
         print(json.dumps(asdict(report), indent=2))
@@ -236,6 +273,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"  largest velocity difference: {report.max_velocity_diff:.3g} [m/s or rad/s]")
         print(f"  largest λ difference:        {report.max_lambda_diff:.3g} [m²]")
         print(f"  bit-exact commands:          {'yes' if report.bit_exact else 'no'}")
+        if report.crc_checked:
+            print(
+                f"  commands compared in full:   {report.commands_compared}, the others by "
+                f"{report.crc_checked} CRC-32s ({report.crc_mismatches} differ)"
+            )
         if report.worst_tick is not None:
             print(f"  worst tick:                  {report.worst_tick}")
         if report.clearance_mismatches:
