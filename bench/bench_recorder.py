@@ -1,4 +1,4 @@
-"""Recording cost: CPU per tick and bytes per tick of format 2 (JSON) and format 3 (protobuf).
+"""Recording cost: CPU per tick and bytes per tick of format 2 (JSON) and format 4 (protobuf).
 
 Runs the real controller and loop in simulated time against the drive model and keeps every
 tick's (command, status, inputs), as the recorder's tick hook receives them: once with the arm
@@ -10,7 +10,12 @@ the statistics message and flush the writer thread does. That is all the recorde
 controller process per tick. Bytes: the file's size after its summary, per tick and per hour at
 the session's rate.
 
-    python bench/bench_recorder.py [--ticks 5000] [--repeats 3]
+`--variants` adds format 4 with parts of it undone, to show what each saves: "command every
+tick" (the command written on every tick, as format 3 did; the prediction kept) and "no
+prediction" (a key tick every tick: the time and measured position as doubles, as format 3
+wrote them; the command still only on status ticks).
+
+    python bench/bench_recorder.py [--ticks 5000] [--repeats 3] [--variants]
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "server"))
 
 from cram_teleop.adapters.recorder import SessionRecorder, robot_info
+from cram_teleop.adapters.recording_channels import TickEncoder
 from cram_teleop.adapters.recording_format import floats
 from cram_teleop.control.config import ControllerConfig
 from cram_teleop.control.controller import Controller
@@ -71,10 +77,32 @@ def session(robot, ticks: int, moving: bool):
     return ctrl, items, config.rate_hz
 
 
+class _CommandEveryTick(TickEncoder):
+    def encode(self, tick, now, cmd, inputs, command=True):
+        return super().encode(tick, now, cmd, inputs, True)
+
+
+class _NoPrediction(TickEncoder):
+    def encode(self, tick, now, cmd, inputs, command=True):
+        self.reset()
+        return super().encode(tick, now, cmd, inputs, command)
+
+
+VARIANTS = {"command every tick": _CommandEveryTick, "no prediction": _NoPrediction}
+
+
 def measure(robot, ctrl, items, rate_hz: float, encoding: str, folder: Path):
     """(per-tick CPU [µs] array, on_tick CPU [µs] array, file bytes)."""
-    path = folder / f"{encoding}.mcap"
-    rec = SessionRecorder(path, ctrl, robot_info(robot, None, None), encoding=encoding)
+    path = folder / "s.mcap"
+    variant = VARIANTS.get(encoding)
+    rec = SessionRecorder(
+        path,
+        ctrl,
+        robot_info(robot, None, None),
+        encoding="json" if encoding == "json" else "protobuf",
+    )
+    if variant is not None:
+        rec._tick_encoder = variant(len(ctrl.q))
     rec._open(ctrl.config, floats(HOME), 0, 0.0)  # what start() does, without the thread
     flush_every = max(1, round(0.25 * rate_hz))  # the writer's flush interval
     cpu = np.empty(len(items))
@@ -95,7 +123,7 @@ def measure(robot, ctrl, items, rate_hz: float, encoding: str, folder: Path):
     return cpu, hook, path.stat().st_size
 
 
-def main(ticks: int = 5000, repeats: int = 3) -> None:
+def main(ticks: int = 5000, repeats: int = 3, variants: bool = False) -> None:
     robot = load_robot()
     import mcap
 
@@ -113,7 +141,7 @@ def main(ticks: int = 5000, repeats: int = 3) -> None:
         ctrl, items, rate = session(robot, ticks, moving)
         rows = {}
         for _ in range(repeats):  # interleaved: both encodings see the same neighbours
-            for encoding in ("json", "protobuf"):
+            for encoding in ("json", "protobuf", *(VARIANTS if variants else ())):
                 with tempfile.TemporaryDirectory() as d:
                     rows.setdefault(encoding, []).append(
                         measure(robot, ctrl, items, rate, encoding, Path(d))
@@ -122,7 +150,9 @@ def main(ticks: int = 5000, repeats: int = 3) -> None:
             cpu = np.concatenate([r[0] for r in runs])
             hook = np.concatenate([r[1] for r in runs])
             size = statistics.median(r[2] for r in runs)
-            label = {"json": "format 2 (JSON)", "protobuf": "format 3 (protobuf)"}[encoding]
+            label = {"json": "format 2 (JSON)", "protobuf": "format 4 (protobuf)"}.get(
+                encoding, encoding
+            )
             per_tick = size / ticks
             print(
                 f"{'moving' if moving else 'at rest':8} {label:22} {np.median(cpu):7.1f} "
@@ -135,5 +165,6 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ticks", type=int, default=5000)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--variants", action="store_true", help="format 4 with parts undone")
     a = parser.parse_args()
-    main(a.ticks, a.repeats)
+    main(a.ticks, a.repeats, a.variants)

@@ -218,6 +218,11 @@ def wrap64(v: int) -> int:
     return ((v + _HALF) & _MASK) - _HALF
 
 
+def _bits_array(a) -> np.ndarray:
+    """The IEEE bits of the doubles of `a` (a copy) as int64."""
+    return np.array(a, dtype=_F8).view(_I8)
+
+
 def commands_crc32(cmd: Command, crc: int = 0) -> int:
     """CRC-32 (`zlib.crc32`) of one command, continuing `crc`: its position's and velocity's
     little-endian doubles, then one byte each for ``enabled`` and ``stop_latched``. Format 4
@@ -291,8 +296,10 @@ class TickEncoder:
     def reset(self, file: bool = False) -> None:
         """The next tick is a key tick (``now`` and the measured position as doubles);
         `file`: also restart the commands' CRC (a new file)."""
-        self._now_prev = self._now_pred = None
-        self._m_prev = self._m_pred = None  # int64 arrays (n,)
+        # the prediction 2 b[k-1] - b[k-2] as b[k-1] + d[k-1], d the difference of the bits
+        # (None after a key tick: a prediction of b[k-1] alone)
+        self._now_prev = self._now_d = None
+        self._m_prev = self._m_d = None  # int64 arrays (n,)
         self._tick = None  # the tick encoded last
         if file:
             self.crc = 0
@@ -308,17 +315,20 @@ class TickEncoder:
         if self._tick is None or tick != self._tick + 1:  # the first, or after dropped ticks
             self.reset()
         self._tick = tick
-        nb = float_bits(now)
-        if self._now_pred is None:
+        nb = _UNPACK_I(_PACK_F(now))[0]
+        prev = self._now_prev
+        if prev is None:
             head = self._head_raw.pack(0x09, tick, 0x11, now)
-            self._now_pred = nb
+            self._now_d = 0
         else:
-            head = self._head_delta.pack(0x09, tick, 0x51, wrap64(nb - self._now_pred))
-            self._now_pred = wrap64(2 * nb - self._now_prev)
+            d = ((nb - prev + _HALF) & _MASK) - _HALF
+            r = ((d - self._now_d + _HALF) & _MASK) - _HALF
+            head = self._head_delta.pack(0x09, tick, 0x51, r)
+            self._now_d = d
         self._now_prev = nb
         pb, vb = _f8(position), _f8(velocity)
         flags = bool(cmd.enabled), bool(cmd.stop_latched)
-        crc = zlib.crc32(_FLAG_BYTES[flags], zlib.crc32(vb, zlib.crc32(pb, self.crc)))
+        crc = zlib.crc32(b"".join((pb, vb, _FLAG_BYTES[flags])), self.crc)
         if command:
             parts = [
                 head,
@@ -340,7 +350,7 @@ class TickEncoder:
                 parts.append(self._measured(m, nb))
             else:  # never from the loop (the drive guard checks the shape): still recorded
                 parts.append(self._generic("measured", _measured_json(m)))
-                self._m_prev = self._m_pred = None
+                self._m_prev = self._m_d = None
         parts.append(self._alive[inputs.drive_alive])
         if inputs.target is not None or inputs.twist is not None or inputs.joint_jog is not None:
             parts.append(self._rare_inputs(inputs))
@@ -349,15 +359,19 @@ class TickEncoder:
         return b"".join(parts)
 
     def _measured(self, m, now_bits: int) -> bytes:
-        b = np.array(m.position, dtype=_F8).view(_I8)  # a copy: kept for the next tick
-        if self._m_pred is None:
+        p = m.position
+        # the bits, without a copy: the recorder's items are not touched after the tick
+        b = p.view(_I8) if type(p) is np.ndarray and p.dtype is _F8 else _bits_array(p)
+        prev = self._m_prev
+        if prev is None:
             body = self._meas_raw + b.tobytes()  # the doubles' own bytes
-            self._m_pred = b
         else:
-            body = self._meas_delta + (b - self._m_pred).tobytes()  # int64: wraps
-            self._m_pred = (b << 1) - self._m_prev
+            d = b - prev  # int64: wraps
+            r = d if self._m_d is None else d - self._m_d
+            body = self._meas_delta + r.tobytes()
+            self._m_d = d
         self._m_prev = b
-        ra = wrap64(float_bits(m.received_at) - now_bits)
+        ra = ((_UNPACK_I(_PACK_F(m.received_at))[0] - now_bits + _HALF) & _MASK) - _HALF
         return body + self._meas_tail.pack(0x11, m.seq, 0x31, ra, 0x21, m.flags)
 
     def _generic(self, name: str, value) -> bytes:
@@ -419,8 +433,8 @@ class TickDecoder:
 
     def __init__(self, schema: Schema) -> None:
         self._schema = schema
-        self._now_prev = self._now_pred = None
-        self._m_prev = self._m_pred = None
+        self._now_prev = self._now_d = None  # as `TickEncoder` keeps them
+        self._m_prev = self._m_d = None
         self._tick = None  # the tick decoded last
 
     def __call__(self, data: bytes) -> dict:
@@ -430,13 +444,13 @@ class TickDecoder:
         self._tick = None  # until this one has decoded
         if d["now"] is not None:  # a key tick, or format 3
             nb = float_bits(d["now"])
-            self._now_pred = nb
-        elif delta is not None and self._now_pred is not None and follows:
-            nb = wrap64(delta + self._now_pred)
+            self._now_d = 0
+        elif delta is not None and self._now_prev is not None and follows:
+            self._now_d = wrap64(delta + self._now_d)
+            nb = wrap64(self._now_prev + self._now_d)
             d["now"] = bits_float(nb)
-            self._now_pred = wrap64(2 * nb - self._now_prev)
         else:  # a message lost before it (or cut): nothing decodes until the next key tick
-            self._now_prev = self._now_pred = self._m_prev = self._m_pred = None
+            self._now_prev = self._now_d = self._m_prev = self._m_d = None
             raise ProtoError("a predicted tick without the tick it is predicted from")
         self._now_prev = nb
         m = d.get("measured")
@@ -448,16 +462,19 @@ class TickDecoder:
     def _measured(self, m: dict, now_bits: int) -> None:
         r = m.pop("position_delta", None)
         if r:
-            if self._m_pred is None or len(r) != len(self._m_pred):
-                self._m_prev = self._m_pred = None
+            if self._m_prev is None or len(r) != len(self._m_prev):
+                self._m_prev = self._m_d = None
                 raise ProtoError("a measured position_delta without the key tick before it")
-            b = np.array(r, dtype=_I8) + self._m_pred  # wraps as the encoder's did
+            d = np.array(r, dtype=_I8)
+            if self._m_d is not None:
+                d += self._m_d  # wraps as the encoder's did
+            b = self._m_prev + d
             m["position"] = b.view(_F8).tolist()
-            self._m_pred = (b << 1) - self._m_prev
+            self._m_d = d
         else:  # as written (a key tick, format 3)
-            b = np.array(m["position"], dtype=_F8).view(_I8)
-            self._m_pred = b if len(b) else None
-        self._m_prev = b if self._m_pred is not None else None
+            b = _bits_array(m["position"]) if m["position"] else None
+            self._m_d = None
+        self._m_prev = b
         ra = m.pop("received_at_delta", None)
         if m["received_at"] is None and ra is not None:
             m["received_at"] = bits_float(wrap64(ra + now_bits))
