@@ -269,9 +269,10 @@ def test_both_formats_replay_bit_exact(tmp_path, encoding):
     with_command = [t.tick for t in rec.ticks if t.command is not None]
     if encoding == "json":
         assert with_status == with_command == list(range(1, 401))
-    else:  # format 4: the command only with the status
+    else:  # format 4: the command with the status, and on the last tick before a flush
         assert set(range(10, 401, 10)) | {1} <= set(with_status) < set(range(1, 401))
-        assert with_command == with_status
+        assert set(with_status) <= set(with_command) < set(range(1, 401))
+        assert with_command[-1] == 400
         enabled_at = next(t.tick for t in rec.ticks if t.status and t.status["enabled"])
         assert rec.ticks[enabled_at - 1].command["enabled"]  # the change at its tick
         assert not rec.ticks[enabled_at - 2].status["enabled"]  # a status the tick before
@@ -597,11 +598,10 @@ def test_the_writer_index_is_bounded_by_max_file_chunks(tmp_path):
             chunks.append(make_reader(f).get_summary().statistics.chunk_count)
     grown = held[ticks] - held[warmup]
     assert grown <= cap * 2048, f"{grown / (ticks - warmup):.0f} bytes per tick"
-    # checked after each tick, whose messages (tick, status, /tf) can each close a chunk,
-    # after a flush may have closed one: cap - 1 + 1 + 3; format 4 closes the file after the
-    # next tick when the one that filled it had no command in the file (one more flush and
-    # three messages); plus the chunk of the final statistics: cap + 7
-    assert len(chunks) >= 20 and max(chunks) <= cap + 7, chunks
+    # checked after each tick (chunks this small: format 4 writes its ticks one by one),
+    # whose messages (tick, status, /tf) can each close a chunk, after a flush may have
+    # closed one: cap - 1 + 1 + 3; plus the chunk of the final statistics
+    assert len(chunks) >= 20 and max(chunks) <= cap + 4, chunks
 
 
 def test_old_recordings_beyond_the_total_cap_are_deleted_oldest_first(tmp_path):
@@ -642,14 +642,14 @@ def _flip_last_bit(a: np.ndarray) -> np.ndarray:
     return b
 
 
-@pytest.mark.parametrize("where", ["between status ticks", "after the last status tick"])
+@pytest.mark.parametrize("where", ["between status ticks", "the last tick without one"])
 def test_a_command_that_differs_without_a_recorded_command_is_caught_by_its_crc(
     tmp_path, monkeypatch, where
 ):
     """Format 4 writes no command on most ticks: a replayed command one bit off on such a
     tick (and on no other: the controller's state is left alone) makes the replay not
-    bit-exact through the CRC-32 of the next recorded command, or of the final statistics
-    for the ticks after the last one."""
+    bit-exact through the CRC-32 of the next recorded command (the file's last tick has
+    one)."""
     from cram_teleop.control import controller as ctrl_mod
 
     path = tmp_path / "s.mcap"
@@ -659,9 +659,9 @@ def test_a_command_that_differs_without_a_recorded_command_is_caught_by_its_crc(
     without = [t.tick for t in rec.ticks if t.command is None]
     if where == "between status ticks":
         flip = next(k for k in without if k > 300)
-    else:
-        flip = 405
-        assert rec.ticks[-1].command is None and rec.stats["commands_through_tick"] == 405
+    else:  # status at 400; the file's last tick (405) has its command
+        flip = max(without)
+        assert rec.ticks[-1].command is not None and rec.ticks[-1].status is None
     assert flip in without
 
     class OneBitOff(Controller):
@@ -733,7 +733,7 @@ def test_every_chunk_decodes_on_its_own_and_a_lost_tick_never_decodes_wrong(tmp_
     from cram_teleop.adapters import recording_channels, recording_proto
 
     path = tmp_path / "s.mcap"
-    record_session(path, 400, chunk_bytes=4096)
+    record_session(path, 1200, flush_interval_s=0.02)  # chunks closed at the flushes
     by_tick = {t.tick: t for t in read_recording(path).ticks}
     chunks = _tick_messages_by_chunk(path)
     assert len(chunks) >= 5
@@ -756,4 +756,4 @@ def test_every_chunk_decodes_on_its_own_and_a_lost_tick_never_decodes_wrong(tmp_
             raised += 1
             continue
         assert _same(d["inputs"], by_tick[d["tick"]].inputs)  # never another value
-    assert raised == len(msgs) - 2
+    assert raised >= 1  # at least the tick after the lost one (until a key tick)

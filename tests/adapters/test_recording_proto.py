@@ -297,3 +297,56 @@ def test_a_smooth_drive_state_and_odd_bit_patterns_round_trip_bit_for_bit():
         for k, (tk, qk) in enumerate(zip(t, q, strict=True))
     ]
     _check_sequence(steps)
+
+
+def _as_ticks(steps: list[dict]) -> list[tuple]:
+    out, tick = [], 0
+    for s in steps:
+        tick += 1 + s["gap"]
+        m = None
+        if s["measured"] is not None:
+            m = MeasuredState(np.array(s["measured"][0]), tick, s["measured"][1], 7)
+        cmd = Command(*(np.array(v) for v in s["vectors"]), *s["flags"])
+        out.append((tick, s["now"], cmd, TickInputs(measured=m), s["command"]))
+    return out
+
+
+def _same_as_tick_by_tick(ticks: list[tuple], cuts: list[int]) -> None:
+    one, batched = channels.TickEncoder(N), channels.TickEncoder(N)
+    want = [one.encode(*t) for t in ticks]
+    got: list[bytes] = []
+    for a, b in zip([0, *cuts], [*cuts, len(ticks)], strict=True):
+        got += batched.encode_batch(ticks[a:b])
+    assert got == want
+    assert batched.crc == one.crc  # and the state goes on alike
+    nxt = (ticks[-1][0] + 1, 1.0, ticks[-1][2], ticks[-1][3], True)
+    assert batched.encode(*nxt) == one.encode(*nxt)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(step, min_size=1, max_size=25), st.lists(st.integers(0, 25), max_size=4))
+def test_a_batch_encodes_as_tick_by_tick(steps, cuts):
+    """`encode_batch` (what the recorder calls at each flush) gives the bytes of `encode`
+    tick by tick, for any batches of any ticks, and leaves the encoder in the same state."""
+    ticks = _as_ticks(steps)
+    _same_as_tick_by_tick(ticks, sorted({min(c, len(ticks)) for c in cuts}))
+
+
+def test_a_batch_of_the_loop_s_ticks_encodes_as_tick_by_tick():
+    """The batch's own path (consecutive ticks, each with a drive state), across keys and
+    sign changes, with the commands written on some ticks."""
+    rng = np.random.default_rng(4)
+    q = np.cumsum(rng.normal(0, 1e-3, (400, N)), axis=0) - 0.01  # crosses 0
+    steps = [
+        {
+            "now": 100.0 + 0.002 * k + rng.normal(0, 1e-6),
+            "measured": (list(q[k]), 100.0 + 0.002 * k - 3e-4),
+            "command": k % 10 == 3,
+            "reset": False,
+            "gap": 0,
+            "flags": (bool(k % 7), k % 50 == 0),
+            "vectors": (list(q[k] * 2), list(-q[k])),
+        }
+        for k in range(400)
+    ]
+    _same_as_tick_by_tick(_as_ticks(steps), [1, 2, 125, 250, 251, 399])

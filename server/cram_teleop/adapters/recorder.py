@@ -27,8 +27,7 @@ format 2, all JSON). Channels (docs/research.md has the full format):
 ``/cram/environment``  the environment in force (name, URDF text; null without one) at
                        the start of each file and after every change, with its
                        ``environment_version``
-``/cram/recorder``     a few times a second and at the end: ticks written, dropped, flushed;
-                       format 4: the CRC-32 of the commands after the last one written
+``/cram/recorder``     a few times a second and at the end: ticks written, dropped, flushed
 ``/tf_static``         format 3, once at the start of each file: the constant link transforms
                        (fixed joints) and ``ee`` (``foxglove.FrameTransforms``, protobuf)
 ``/tf``                format 3, every `status_every` ticks while the commanded q or the
@@ -148,6 +147,13 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 DEFAULT_QUEUE_TICKS = 5000  # 10 s at 500 Hz
+MAX_BATCH = 250
+"""Format 4 encodes the ticks waiting at each flush together (4 times a second: about 125
+at 500 Hz); at most this many, and at most a chunk's worth (`TICK_BYTES_BOUND`), so that a
+file is closed within a few chunks of `max_file_chunks`."""
+TICK_BYTES_BOUND = 2048
+"""Bytes a tick's messages take at most before compression (tick, status and /tf: about
+170 + 500 + 1100 with 12 joints)."""
 DEFAULT_STATUS_EVERY = 10
 """Format 3 writes `/cram/status` every this many ticks (50 Hz at 500 Hz, 100 Hz at 1 kHz)
 and on every tick whose code, activity, mode or flags differ from the tick before: replay
@@ -244,8 +250,8 @@ class SessionRecorder:
         self._max_file_chunks = int(max_file_chunks)
         self._file_chunks = 0  # chunks the writer has closed in the current file
         self._open_chunk_bytes = 0  # bytes of the chunk being built
-        self._key_next = True  # the next tick starts a chunk: a key tick
-        self._last_command_written = True  # the newest tick's command is in the file
+        self._pending: list[tuple] = []  # format 4: ticks waiting for `_write_pending`
+        self._max_batch = max(1, min(MAX_BATCH, int(chunk_bytes) // TICK_BYTES_BOUND))
         self._max_total_bytes = max_total_bytes
         self._last_config: ControllerConfig | None = None
         self._last_tick = 0
@@ -317,7 +323,7 @@ class SessionRecorder:
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         self._file_chunks = self._open_chunk_bytes = 0
         self._prev_key = None  # a new file starts with a status
-        self._tick_encoder.reset(file=True)  # and a key tick, the commands' CRC from 0
+        self._tick_encoder.reset(file=True)  # and the commands' CRC from 0
         self._writer = new_writer(self._file, self._chunk_bytes, protobuf=self._proto)
         self._writer.start(profile="", library="cram-teleop recorder")
         self._add_message = MessageAppender(self._writer).add
@@ -406,9 +412,9 @@ class SessionRecorder:
 
     def _rotate_if_full(self) -> None:
         """Writer thread: go on in a new file once this one has reached max_file_bytes or
-        max_file_chunks, after a tick whose command is in the file (format 4 writes it on
-        the tick before a new file, so each part ends with its last command)."""
-        if not self._last_command_written or not self._file_full():
+        max_file_chunks, after a tick whose command is in the file (format 4: once its
+        waiting ticks are written, the last with its command)."""
+        if self._pending or not self._file_full():
             return
         self._finish_file()
         self.path = new_session_path(self.path.parent)
@@ -492,7 +498,6 @@ class SessionRecorder:
         if self._open_chunk_bytes > self._chunk_bytes:  # the writer has just closed the chunk
             self._file_chunks += 1
             self._open_chunk_bytes = 0
-            self._key_next = True
 
     def _flush(self) -> None:
         """Close the chunk being built (if any) and flush the file."""
@@ -500,7 +505,6 @@ class SessionRecorder:
         if self._open_chunk_bytes:
             self._file_chunks += 1
             self._open_chunk_bytes = 0
-            self._key_next = True
 
     def _write_item(self, item: tuple) -> None:
         if item[0] != "tick":
@@ -510,19 +514,13 @@ class SessionRecorder:
         ns = self._log_ns(status.time)
         k = status.tick
         if self._proto:
-            encoder = self._tick_encoder
-            if self._key_next:  # a new chunk starts with a key tick: it decodes on its own
-                encoder.reset()
-                self._key_next = False
-            due = self._status_due(status)  # format 4: the command only with a status ...
-            last = self._file_full()  # ... and on the last tick of a file
-            self._write("tick", ns, k, encoder.encode(k, status.time, cmd, inputs, due or last))
-            self._last_command_written = due or last
-            if due:
-                self._write("status", ns, k, self._encode_status(status))
-            # the 3D panel's link poses: 50 Hz at 500 Hz while moving, 1 Hz at rest
-            if k % self._status_every == 0 and self._tf.due(k, cmd.position, status.target):
-                self._write("tf", ns, k, self._tf.encode(ns, cmd.position, status))
+            # format 4: the ticks wait for the next flush (or MAX_BATCH of them) and are
+            # encoded together (`_write_pending`); the status is due now (a change is
+            # seen tick by tick)
+            self._pending.append((k, ns, cmd, status, inputs, self._status_due(status)))
+            if len(self._pending) >= self._max_batch:
+                self._write_pending()
+            return
         else:
             msg = {
                 "tick": k,
@@ -536,8 +534,39 @@ class SessionRecorder:
         self._last_tick = k
         self._last_q = cmd.position
 
+    def _write_pending(self) -> None:
+        """Format 4: encode and write the ticks waiting (`TickEncoder.encode_batch`), their
+        statuses and `/tf`. The first tick of a batch is a key tick (so a chunk closed at a
+        flush decodes on its own) and the last one carries its command (so every flushed
+        part of a file, and every file, ends with a command)."""
+        pending, self._pending = self._pending, []
+        if not pending:
+            return
+        encoder = self._tick_encoder
+        encoder.reset()
+        last = len(pending) - 1
+        datas = encoder.encode_batch(
+            [
+                (k, st.time, cmd, inputs, due or j == last)
+                for j, (k, _, cmd, st, inputs, due) in enumerate(pending)
+            ]
+        )
+        every = self._status_every
+        for (k, ns, cmd, status, _, due), data in zip(pending, datas, strict=True):
+            self._write("tick", ns, k, data)
+            if due:
+                self._write("status", ns, k, self._encode_status(status))
+            # the 3D panel's link poses: 50 Hz at 500 Hz while moving, 1 Hz at rest
+            if k % every == 0 and self._tf.due(k, cmd.position, status.target):
+                self._write("tf", ns, k, self._tf.encode(ns, cmd.position, status))
+        self.written_ticks += len(pending)
+        self._last_tick = pending[-1][0]
+        self._last_q = pending[-1][2].position
+
     def _write_rare(self, item: tuple) -> None:
-        """A configuration, environment or event item of the queue."""
+        """A configuration, environment or event item of the queue (after the ticks before
+        it)."""
+        self._write_pending()
         if item[0] == "config":
             _, status, config = item
             msg = {
@@ -576,6 +605,11 @@ class SessionRecorder:
         return changed or status.tick % self._status_every == 0
 
     def _write_stats(self, final: bool = False) -> None:
+        try:
+            self._write_pending()
+        except Exception:
+            self.write_errors += 1
+            log.exception("writing the recorded ticks failed")
         msg = {
             "written_ticks": self.written_ticks,
             "dropped_ticks": self.dropped_ticks,
@@ -584,9 +618,6 @@ class SessionRecorder:
             "write_errors": self.write_errors,
             "final": final,
         }
-        if self._proto:  # the commands after the last one written, for replay to check
-            msg["commands_crc32"] = self._tick_encoder.crc
-            msg["commands_through_tick"] = self._last_tick
         try:
             self._write("recorder", self._last_ns, 0, msg)  # in time order with the ticks
             self._flush()
@@ -604,8 +635,11 @@ class SessionRecorder:
             except IndexError:
                 if self._stop.is_set():
                     break
-                if time.monotonic() >= next_flush and self.flushed_ticks != self.written_ticks:
+                if time.monotonic() >= next_flush and (
+                    self._pending or self.flushed_ticks != self.written_ticks
+                ):
                     self._write_stats()
+                    self._rotate_if_full()
                     next_flush = time.monotonic() + self._flush_interval
                 time.sleep(0.002)
                 continue
@@ -618,5 +652,6 @@ class SessionRecorder:
                     log.exception("writing a recorded tick failed")
             if time.monotonic() >= next_flush:
                 self._write_stats()
+                self._rotate_if_full()
                 next_flush = time.monotonic() + self._flush_interval
             time.sleep(0)  # hand the GIL to the loop thread if it is waiting for it

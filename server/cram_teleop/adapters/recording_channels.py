@@ -374,6 +374,111 @@ class TickEncoder:
         ra = ((_UNPACK_I(_PACK_F(m.received_at))[0] - now_bits + _HALF) & _MASK) - _HALF
         return body + self._meas_tail.pack(0x11, m.seq, 0x31, ra, 0x21, m.flags)
 
+    def encode_batch(self, ticks: list[tuple]) -> list[bytes]:
+        """`encode` of each of `ticks` ((tick, now, cmd, inputs, command) each), in order:
+        the same bytes, with the NumPy work done once for the batch when its ticks follow
+        one another and each has a measured state and nothing rare (the loop's ticks);
+        else tick by tick."""
+        n, shape = self._n, self._shape
+        if len(ticks) < 2:
+            return [self.encode(*t) for t in ticks]
+        first = ticks[0][0]
+        for j, (tick, _, cmd, inputs, _) in enumerate(ticks):
+            m = inputs.measured
+            if (
+                tick != first + j
+                or m is None
+                or m.position.shape != shape
+                or cmd.position.shape != shape
+                or cmd.velocity.shape != shape
+                or inputs.target is not None
+                or inputs.twist is not None
+                or inputs.joint_jog is not None
+                or inputs.events
+            ):
+                return [self.encode(*t) for t in ticks]
+        if self._tick is None or first != self._tick + 1:
+            self.reset()
+        self._tick = ticks[-1][0]
+        count = len(ticks)
+        now_bits = np.array([t[1] for t in ticks], dtype=_F8).view(_I8)
+        meas = [t[3].measured for t in ticks]
+        m_bits = np.array([m.position for m in meas], dtype=_F8).view(_I8)
+        ra = np.array([m.received_at for m in meas], dtype=_F8).view(_I8) - now_bits
+        now_r = self._residuals(now_bits, "_now_prev", "_now_d", 0)
+        m_r = self._residuals(m_bits, "_m_prev", "_m_d", None)
+        rows = np.empty((count, 16 * n + 2), dtype=np.uint8)
+        rows[:, : 8 * n] = np.array([t[2].position for t in ticks], dtype=_F8).view(np.uint8)
+        rows[:, 8 * n : 16 * n] = np.array([t[2].velocity for t in ticks], dtype=_F8).view(np.uint8)
+        rows[:, 16 * n] = [bool(t[2].enabled) for t in ticks]
+        rows[:, 16 * n + 1] = [bool(t[2].stop_latched) for t in ticks]
+        cmd_bytes = rows.tobytes()
+        row, half = 16 * n + 2, 8 * n
+        m_raw = m_bits.tobytes()
+        now_list, ra_list = now_r, ra.tolist()
+        head_raw, head_delta, tail = self._head_raw.pack, self._head_delta.pack, self._meas_tail
+        crc, since = self.crc, 0
+        out = []
+        for j, (tick, now, cmd, inputs, command) in enumerate(ticks):
+            r = now_list[j]
+            parts = [
+                head_raw(0x09, tick, 0x11, now) if r is None else head_delta(0x09, tick, 0x51, r)
+            ]
+            if command:
+                a = j * row
+                crc = zlib.crc32(cmd_bytes[since * row : a + row], crc)
+                since = j + 1
+                parts += (
+                    self._cmd_head,
+                    cmd_bytes[a : a + half],
+                    self._cmd_vel,
+                    cmd_bytes[a + half : a + 2 * half],
+                    self._flags[bool(cmd.enabled), bool(cmd.stop_latched)],
+                    self._crc_tag,
+                    varint(crc),
+                )
+                crc = 0
+            m = meas[j]
+            body = m_raw[j * half : (j + 1) * half] if m_r[j] is None else m_r[j]
+            parts += (
+                self._meas_raw if m_r[j] is None else self._meas_delta,
+                body,
+                tail.pack(0x11, m.seq, 0x31, ra_list[j], 0x21, m.flags),
+                self._alive[inputs.drive_alive],
+            )
+            out.append(b"".join(parts))
+        self.crc = zlib.crc32(cmd_bytes[since * row :], crc)
+        return out
+
+    def _residuals(self, bits: np.ndarray, prev_name: str, d_name: str, key_d) -> list:
+        """Per tick of the batch: None (written as is: a key) or the prediction's error of
+        `bits` (int64 of shape (N,) or (N, n)): what `encode` gives tick by tick, with the
+        encoder's state (`prev_name`, `d_name`) taken and left as it leaves it."""
+        prev, d_prev = getattr(self, prev_name), getattr(self, d_name)
+        out: list = []
+        if prev is None:  # the batch's first value is a key
+            out.append(None)
+            d_prev, prev, bits_rest = key_d, bits[0], bits[1:]
+        else:
+            bits_rest = bits
+        if len(bits_rest):
+            ext = np.concatenate((np.asarray(prev)[None], bits_rest))  # int64: wraps
+            d = np.diff(ext, axis=0)
+            dd = d.copy()
+            if d_prev is not None:
+                dd[0] -= d_prev
+            dd[1:] -= d[:-1]
+            if dd.ndim == 1:
+                out += dd.tolist()
+            else:
+                raw = dd.tobytes()
+                w = dd.shape[1] * 8
+                out += [raw[i * w : (i + 1) * w] for i in range(len(dd))]
+            d_prev = d[-1] if d.ndim > 1 else int(d[-1])
+        setattr(self, prev_name, bits[-1] if bits.ndim > 1 else int(bits[-1]))
+        setattr(self, d_name, d_prev)
+        return out
+
     def _generic(self, name: str, value) -> bytes:
         return self._encoders[name](value)
 

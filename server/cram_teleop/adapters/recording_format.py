@@ -375,8 +375,6 @@ SCHEMAS: dict[str, dict] = {
             "queue_high_water": {"type": "integer"},
             "write_errors": {"type": "integer"},
             "final": {"type": "boolean"},
-            "commands_crc32": {"type": "integer"},
-            "commands_through_tick": {"type": "integer"},
         }
     ),
 }

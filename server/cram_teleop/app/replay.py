@@ -9,9 +9,9 @@ and by how much the behaviour moved.
 
 A version-4 file has the command of its status ticks only: replay compares those in full and,
 on each, the CRC-32 of every replayed command since the one before with the CRC recorded
-there (and the commands after the last one with the CRC of the last `/cram/recorder`
-message), so every tick's command is still checked bit for bit; the differences in size are
-those of the status ticks.
+there; the recorder writes the command of the last tick of each flush too, so every tick's
+command a file holds is still checked bit for bit (a file cut by a kill included); the
+differences in size are those of the ticks with a command.
 """
 
 from __future__ import annotations
@@ -157,8 +157,6 @@ def replay_recording(recording: Recording) -> ReplayReport:
     flags = codes = changes = clearances = 0
     compared = crc_bad = crc_checked = 0
     crc = 0  # of the replayed commands since the last recorded one (format 4)
-    stats = recording.stats or {}
-    tail_tick = stats.get("commands_through_tick")  # the last statistics' CRC covers ...
     predicted = recording.session.get("format_version", 0) >= 4  # commands on status ticks
     exact = True
     n = 0
@@ -175,9 +173,6 @@ def replay_recording(recording: Recording) -> ReplayReport:
                 crc_checked += 1
                 crc_bad += crc != rec.commands_crc32
                 crc = 0
-            elif rec.tick == tail_tick and "commands_crc32" in stats:  # ... up to its tick
-                crc_checked += 1
-                crc_bad += crc != stats["commands_crc32"]
         if rec.command is not None:  # format 4: only on the status ticks
             compared += 1
             want_p = np.asarray(rec.command["position"], dtype=float)
