@@ -6,9 +6,10 @@ moving all the time (a new target every second, back and forth) and once at rest
 the same ticks to a `SessionRecorder` of each encoding, in this thread: per tick, the CPU time
 (`time.thread_time_ns`) of `on_tick` (the loop thread's part) plus the writer's `_write_item`
 (serialise, add to the chunk, compress the chunk when it closes) plus, every 0.25 s of ticks,
-the statistics message and flush the writer thread does. That is all the recorder costs the
-controller process per tick. Bytes: the file's size after its summary, per tick and per hour at
-the session's rate.
+the statistics message and flush the writer thread does (format 4 encodes and writes its
+ticks there, all at once: its median is the queueing alone and its mean is the figure). That
+is all the recorder costs the controller process per tick. Bytes: the file's size after its
+summary, per tick and per hour at the session's rate.
 
 `--variants` adds format 4 with parts of it undone, to show what each saves: "command every
 tick" (the command written on every tick, as format 3 did; the prediction kept) and "no
@@ -78,14 +79,17 @@ def session(robot, ticks: int, moving: bool):
 
 
 class _CommandEveryTick(TickEncoder):
-    def encode(self, tick, now, cmd, inputs, command=True):
-        return super().encode(tick, now, cmd, inputs, True)
+    def encode_batch(self, ticks):
+        return super().encode_batch([(*t[:4], True) for t in ticks])
 
 
 class _NoPrediction(TickEncoder):
-    def encode(self, tick, now, cmd, inputs, command=True):
-        self.reset()
-        return super().encode(tick, now, cmd, inputs, command)
+    def encode_batch(self, ticks):
+        out = []
+        for t in ticks:
+            self.reset()
+            out.append(self.encode(*t))
+        return out
 
 
 VARIANTS = {"command every tick": _CommandEveryTick, "no prediction": _NoPrediction}
