@@ -745,15 +745,16 @@ def test_every_chunk_decodes_on_its_own_and_a_lost_tick_never_decodes_wrong(tmp_
             t = by_tick[d["tick"]]
             assert _same(d["inputs"], t.inputs) and d["now"] == t.now
     msgs = max(chunks, key=len)
-    assert len(msgs) > 4
+    predicted = [recording_proto.decode(schema, m)["now"] is None for m in msgs]
+    lost = next(i for i in range(1, len(msgs) - 1) if predicted[i + 1])
     decode = recording_channels.TickDecoder(schema)
-    decode(msgs[0])
-    raised = 0
-    for data in msgs[2:]:  # msgs[1] lost
+    for data in msgs[:lost]:
+        decode(data)
+    with pytest.raises(recording_proto.ProtoError):
+        decode(msgs[lost + 1])  # predicted from the lost one
+    for data in msgs[lost + 2 :]:
         try:
             d = decode(data)
-        except recording_proto.ProtoError:
-            raised += 1
+        except recording_proto.ProtoError:  # until the next key tick
             continue
         assert _same(d["inputs"], by_tick[d["tick"]].inputs)  # never another value
-    assert raised >= 1  # at least the tick after the lost one (until a key tick)

@@ -68,7 +68,10 @@ thread) only appends the tick's (already immutable) objects to a bounded deque a
 it has to drop when the deque is full. A writer thread serialises, writes and, every
 `flush_interval_s`, closes the chunk and flushes the file, so a SIGKILL loses at most that
 interval; `close` drains everything and writes the summary. The writer yields the GIL after
-each tick (`time.sleep(0)`), so the loop thread never waits on it for long.
+each tick (`time.sleep(0)`), so the loop thread never waits on it for long. Format 4 keeps
+the ticks in a list until the flush (or `MAX_BATCH`) and encodes them together
+(`TickEncoder.encode_batch`): the same loss at a SIGKILL (they were in the open chunk's
+memory before), no NumPy call per tick.
 """
 
 from __future__ import annotations
