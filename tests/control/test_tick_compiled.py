@@ -54,10 +54,65 @@ DT = CONFIG.dt
 TOL = 1e-12  # see the module docstring
 POSE_TOL = 20 * TOL  # the status's pose values: the FK's Lipschitz bound x TOL
 WIDE_ANGLE_RAD = 2 * math.pi / 3
-LOG3_TOL = 1e-10
-"""Beyond 2 pi / 3 `pin.log3`, which the reference's pose error calls, loses digits (about
-5e-11 rad near pi, `test_pinocchios_log3_loses_digits_beyond_two_thirds_pi`); the kernel's log
-keeps them. A status's rotation error that large is compared to this bound instead."""
+U = np.finfo(float).eps / 2  # unit roundoff
+PIN_SWITCH_RAD = math.acos(-1 + np.finfo(float).eps ** (1 / 3))
+"""`pin.log3` (the installed Pinocchio 4) first re-orthonormalises R, then takes acos of
+(tr R - 1) / 2 and theta / sin(theta) times the skew part while (tr R - 1) / 2 >= -1 + eps^(1/3),
+that is, below this angle (pi - 3.5e-3); beyond it, the angle as 2 atan2 of a quaternion."""
+ROT_ERR_FROB = (12 * (2 * 9 + 15) + 9 + 15 + 9) * U
+"""Bound on ||R - R_exact||_F of the rotation error R_target R_ee^T as either tick computes it,
+R_exact being the same product in exact arithmetic on the same model (both ticks read
+Pinocchio's joint placements). A 3x3 product of rotations rounds by at most
+gamma_3 ||A||_F ||B||_F ~ 3u * 3 = 9u in Frobenius norm (Higham, Accuracy and Stability,
+eq. 3.13), and errors already in A or B pass through a product with a rotation unchanged in
+that norm. Per joint: two products (parent x placement, x joint motion) and the joint's
+rotation from cos/sin (<= 5u per entry, 15u); then the EE placement (9u), the target's matrix
+from its quaternion (15u) and the product R_target R_ee^T (9u)."""
+
+
+def log_angle_tol(theta_c: float, rot_err: float = ROT_ERR_FROB) -> float:
+    """Beyond 2 pi / 3 `pin.log3`, which the reference's pose error calls, loses digits (its
+    acos is ill-conditioned near pi, `test_pinocchios_log3_loses_digits_beyond_two_thirds_pi`);
+    the kernel's log keeps them. A status's rotation error that large is compared to this bound
+    on |theta_c - theta_r|: the compiled tick's angle against the reference's |pin.log3(R)|,
+    theta_c >= 2 pi / 3, both matrices within rot_err (Frobenius) of the same exact rotation of
+    angle theta*.
+
+    - The kernel takes atan2(|vee(R - R^T)| / 2, (tr R - 1) / 2): d theta = c ds - s dc, so
+      |theta_c - theta*| <= (1 / sqrt 2 + sqrt 3 / 2) rot_err + 8u, below 2 rot_err + 8u.
+    - pin re-orthonormalises R (two column normalisations, each at most doubling a column's
+      error, and two cross products): its matrix is within e = 12 rot_err + 16u of R_exact.
+    - It takes theta' = acos(x), x = (tr R - 1) / 2, |x - cos theta*| <= dx = (sqrt 3 e + 8u)
+      / 2 (|tr E| <= sqrt 3 ||E||_F; two additions, a subtraction, a halving). acos is
+      1/2-Hoelder, |acos a - acos b| <= (pi / 2) sqrt|a - b|, which places theta' and theta*
+      below theta_hi; on [pi / 2, pi] sin decreases, so the mean value theorem gives
+      |theta' - theta*| <= dth = min((pi / 2) sqrt dx, dx / sin theta_hi).
+    - Below PIN_SWITCH_RAD, theta_r = theta' |vee(R - R^T) / 2| / sin theta', the vee part
+      within e / sqrt 2 + 2u of sin theta*: g(t) = t sin theta* / sin t moves by
+      |g'| <= (1 + dth / sin t_hi)(1 + t_hi |cot t_hi|) per radian of theta', and the vee
+      error adds t_hi (e / sqrt 2 + 2u) / sin t_hi, plus 4u pi.
+    - Beyond it, the angle is 2 atan2(|v|, w) of the quaternion (w, v) read off the largest
+      diagonal entry (whose square root is >= 1 there): |d theta| <= 4 e + 16u pi.
+    """
+    own = 2 * rot_err + 8 * U  # the kernel's error, and the bound on |theta* - theta_c|
+    e = 12 * rot_err + 16 * U
+    dx = (math.sqrt(3) * e + 8 * U) / 2
+    holder = math.pi / 2 * math.sqrt(dx)
+    theta_hi = min(math.pi, theta_c + own + holder)
+    s = math.sin(theta_hi)
+    dth = min(holder, dx / s)
+    bounds = []
+    if theta_hi >= PIN_SWITCH_RAD:  # pin's quaternion formula may have run
+        bounds.append(4 * e + 16 * U * math.pi)
+    if theta_c - own - dth < PIN_SWITCH_RAD:  # its skew formula may have run
+        t_hi = min(theta_hi, PIN_SWITCH_RAD + dth)  # theta' and theta* lie below this
+        s_far = math.sin(t_hi)
+        gain = (1 + dth / s_far) * (1 + t_hi * abs(math.cos(t_hi)) / s_far)
+        vee = t_hi * (e / math.sqrt(2) + 2 * U) / s_far
+        bounds.append(gain * dth + vee + 4 * U * math.pi)
+    return own + max(bounds)
+
+
 Q0 = np.array([0.65] + [0.1, -0.1] * 5 + [0.1])
 DATA = Path(__file__).parents[1] / "adapters" / "data"
 
@@ -85,7 +140,8 @@ def assert_ticks_agree(k, c, r) -> None:
     for name in ("ee_position", "ee_wxyz", "error_position"):
         assert _same(getattr(sc, name), getattr(sr, name), POSE_TOL), (where, name)
     e_c, e_r = sc.error_rotation, sr.error_rotation
-    tol = LOG3_TOL if max(e_c, e_r) > WIDE_ANGLE_RAD else POSE_TOL  # nan: both nan, below
+    wide = max(e_c, e_r) > WIDE_ANGLE_RAD  # nan: both nan, below
+    tol = POSE_TOL + log_angle_tol(e_c) if wide else POSE_TOL  # POSE_TOL: q's difference
     assert (math.isnan(e_c) and math.isnan(e_r)) or abs(e_c - e_r) <= tol, (where, e_c, e_r)
     assert (sc.measures is None) == (sr.measures is None), where
     if sc.measures is not None:
@@ -164,10 +220,14 @@ def test_the_quaternion_is_the_numpy_one(v):
 
 
 def test_pinocchios_log3_loses_digits_beyond_two_thirds_pi():
-    """The bound LOG3_TOL: rotation angles recovered from exp3 of known vectors, against the
-    angle itself; the kernel's log (the compiled tick's) to a few ulps throughout."""
+    """The bound `log_angle_tol`: rotation angles recovered from exp3 of known vectors,
+    against the angle itself; the kernel's log (the compiled tick's) within its own part of the
+    bound throughout."""
+    # exp3's R: Rodrigues (<= 5u per entry, 15u) of a vector whose norm is theta within 4u
+    # theta (its scaling), which moves R by sqrt 2 times that
+    exp3_err = (15 + 4 * math.sqrt(2) * math.pi) * U
     rng = np.random.default_rng(7)
-    worst_pin = worst_kernel = worst_pin_below = 0.0
+    worst_pin = worst_pin_below = 0.0
     out = np.empty(3)
     for _ in range(20000):
         axis = rng.normal(size=3)
@@ -176,15 +236,15 @@ def test_pinocchios_log3_loses_digits_beyond_two_thirds_pi():
         R = pin.exp3(w)
         err_pin = abs(float(np.linalg.norm(pin.log3(R))) - theta)
         _kernels.rotation_log(R, out)
-        worst_kernel = max(worst_kernel, abs(float(np.linalg.norm(out)) - theta))
+        err_kernel = abs(float(np.linalg.norm(out)) - theta)
+        assert err_kernel <= 2 * exp3_err + 8 * U, (theta, err_kernel)
         if theta > WIDE_ANGLE_RAD:
+            assert err_pin <= log_angle_tol(theta, exp3_err), (theta, err_pin)
             worst_pin = max(worst_pin, err_pin)
         else:
             worst_pin_below = max(worst_pin_below, err_pin)
-    # exp3 itself rounds R by a few ulps: the kernel's 1e-14 is 50 ulps of pi
-    assert worst_kernel < 1e-14
     assert worst_pin_below < TOL / 10  # where the tick compares to POSE_TOL, both are exact
-    assert 1e-13 < worst_pin < LOG3_TOL  # beyond, pin's error is real, and within the bound
+    assert worst_pin > 1e3 * U  # beyond, pin's error is real: far above rounding
 
 
 @pytest.mark.parametrize(
