@@ -423,3 +423,40 @@ def test_the_limit_flag_and_largest_step_are_those_of_the_published_command():
     assert any(Condition.NEAR_COLLISION in s.conditions for s in statuses)  # changed steps
     assert any(a for _, _, a, _ in seen)  # and steps at the limit, kept
     assert sum(Condition.NEAR_COLLISION not in s.conditions for s in statuses) > 500
+
+
+def test_a_status_carries_the_exact_clearance_when_it_may_be_published_and_none_otherwise():
+    """The guard computes the exact clearance only where its step needs it (the broad phase
+    shows every pair >= d_s otherwise); the status carries it, as the measures, on ticks with
+    detail and on changes of code (what the loop publishes), and null on the others. A jog
+    into the wall 80 mm in front of the tip, every 4th tick with detail: each clearance
+    carried is the oracle's unfiltered minimum (within CLEARANCE_TOL_M) with its pair."""
+    rig = Rig(WALL)
+    twist = parse_twist(0.1 * AXIS, [0, 0, 0], "base", 0.1)
+    carried = nulls = 0
+    last_code = rig.statuses[-1].code
+    for i in range(1500):
+        rig.t += rig.config.dt
+        rig.seq += 1
+        inputs = TickInputs(
+            twist=(twist, rig.t, "test"),
+            measured=MeasuredState(rig.drive_q.copy(), rig.seq, rig.t),
+        )
+        detail = i % 4 == 0
+        cmd, st = rig.ctrl.tick(rig.t, inputs, detail=detail)
+        rig.drive_q = cmd.position.copy()
+        changed = st.code is not last_code
+        last_code = st.code
+        if detail or changed:
+            every = rig.oracle.distances_unfiltered(st.q_command)
+            k = int(np.argmin(every))
+            assert st.clearance is not None
+            assert abs(st.clearance.min_m - every[k]) <= CLEARANCE_TOL_M
+            assert st.clearance.pair == rig.oracle.pair_names[k]
+            carried += 1
+        else:
+            assert st.clearance is None
+            nulls += 1
+    near = rig.oracle.distances_unfiltered(rig.drive_q).min()
+    assert near < 0.006  # the jog came to rest at d_s: certified and exact ticks both seen
+    assert carried > 300 and nulls > 1000

@@ -110,7 +110,9 @@ class Sink:
 def test_the_loop_swaps_a_submitted_checker_in_at_its_next_tick_not_before():
     rig = Rig()
     rig.stop()
-    loop = ControlLoop(rig.ctrl, Sink(), clock=lambda: rig.t)
+    # every status published (status_every=1): the clearance is that of the statuses the
+    # loop publishes (`Status.clearance`: null on the others, as the measures)
+    loop = ControlLoop(rig.ctrl, Sink(), clock=lambda: rig.t, status_every=1)
     loop.submit_environment(checker(FAR))  # built in this thread, as the bus worker does
     assert rig.ctrl.clearance is None  # nothing changes between ticks
     loop.submit_measured(HOME.copy(), rig.seq + 1)

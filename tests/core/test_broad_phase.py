@@ -141,3 +141,72 @@ def test_the_listed_candidates_give_the_same_results_as_the_whole_arrays():
         fast_paths += a.min_m < listed._cutoff_m
     assert whole._cutoff_m == -1.0
     assert fast_paths > 30  # most of the sample took the listed path
+
+
+def _wall_checker(robot, gap_m: float):
+    """The bay with a 200 x 200 x 20 mm box `gap_m` in front of the home tip sphere (20 mm
+    radius), across its axis: configurations about home have pairs a few mm apart."""
+    q = np.array(cram_configurations().q("home"), dtype=float)
+    T = robot.fk(q)
+    centre = T[:3, 3] + (0.02 + gap_m + 0.01) * T[:3, 2]
+    xyz = " ".join(f"{v:.9f}" for v in centre)
+    rpy = " ".join(f"{v:.9f}" for v in pin.rpy.matrixToRpy(T[:3, :3]))
+    wall = (
+        '  <link name="wall"><collision><geometry><box size="0.2 0.2 0.02"/></geometry>'
+        "</collision></link>\n"
+        '  <joint name="wall_j" type="fixed"><parent link="wing_bay_base"/>'
+        f'<child link="wall"/><origin xyz="{xyz}" rpy="{rpy}"/></joint>\n'
+    )
+    head, tail = BAY_URDF.read_text().rsplit("</robot>", 1)
+    return CollisionChecker(robot, collision.parse_environment(head + wall + "</robot>" + tail)), q
+
+
+def test_every_positive_tight_bound_is_below_coals_distance_within_its_tolerance():
+    """The guard's certificate (`least_bound` >= d_s + COAL_TOLERANCE_M: no coal call) rests
+    on each positive tight bound t of a pair being at most coal's distance e + tol: t is a
+    lower bound of the true distance (each shape inside its sphere, box and capsule; the box
+    and capsule bounds lowered by 1e-4 m more), and coal's distance of separate shapes is
+    within its GJK tolerance (1e-6, relative to the distance: at most 1e-6 m below 1 m) of
+    the true one. Checked on every pair of random configurations in the bay (near its walls)
+    and about a wall a few mm in front of the tip, against the unfiltered call; and the least
+    bound against the exact clearance."""
+    robot = load_robot()
+    tol = collision.COAL_TOLERANCE_M
+    rng = np.random.default_rng(11)
+    bay = CollisionChecker(robot, collision.load_environment(BAY_URDF))
+    walled, home = _wall_checker(robot, 0.003)
+    cases = [(bay, q) for q in _bay_configurations(robot, 150, 12)]
+    cases += [(walled, home + rng.normal(0.0, 0.01, size=home.shape)) for _ in range(150)]
+    small = 0
+    for checker, q in cases:
+        q = np.clip(q, robot.limits.q_min, robot.limits.q_max)
+        least = checker.least_bound(q)
+        tight = checker._tight.copy()
+        every = checker.distances_unfiltered(q)
+        positive = tight > 0.0
+        assert np.all(tight[positive] <= every[positive] + tol)
+        if least > 0.0:
+            assert least <= checker.clearance(q).min_m + tol
+            small += least < 0.05
+    assert small > 50  # many configurations with a pair within d_i (where it matters)
+
+
+def test_a_certified_configuration_has_every_pair_at_least_the_threshold():
+    """Where `least_bound(q)` >= d + tol for a positive d, no pair's coal distance is below
+    d: over configurations about a wall 3 mm in front of the tip, with d from 1 to 10 mm."""
+    robot = load_robot()
+    tol = collision.COAL_TOLERANCE_M
+    rng = np.random.default_rng(5)
+    checker, home = _wall_checker(robot, 0.003)
+    certified = 0
+    for _ in range(200):
+        q = np.clip(
+            home + rng.normal(0.0, 0.005, size=home.shape), robot.limits.q_min, robot.limits.q_max
+        )
+        least = checker.least_bound(q)
+        every = checker.distances_unfiltered(q)
+        for d in (0.001, 0.003, 0.005, 0.01):
+            if least > 0.0 and least >= d + tol:
+                certified += 1
+                assert every.min() >= d
+    assert certified > 100

@@ -156,3 +156,41 @@ def test_a_prismatic_joint_after_a_revolute_one_has_no_levers():
     j2 = model.addJoint(j1, pin.JointModelRZ(), pin.SE3(np.eye(3), np.array([0.5, 0, 0])), "r")
     lever = joint_levers(model, [j2], np.array([[0.3, 0.0, 0.0]]), np.array([0.1]))
     np.testing.assert_allclose(lever, [[1.0, 0.3 + 0.1 + LEVER_SLACK_M]], rtol=1e-15)
+
+
+def test_with_lower_bounds_the_distances_are_at_most_the_exact_ones_and_the_pairs_a_superset(
+    robot, checker
+):
+    """`near_reach(..., lower=True)` lists, for a pair coal has not measured, its tight bound
+    (a lower bound of its distance) instead: each listed pair is either one of the exact
+    call's (its distance no larger, its reach the same) or one whose exact distance is not
+    within d_i; so a step it passes (`met_within_rows`, whose allowance grows with the
+    distance) the exact pairs pass too."""
+    rng = np.random.default_rng(9)
+    lowered = passed = 0
+    for q in _bay_configurations(robot, 120, 10):  # each a new q: nothing measured at it
+        dq = rng.normal(0.0, 1e-4, size=q.shape)
+        d_low, r_low = checker.near_reach(q, dq, D_I, lower=True)
+        used = checker.near_reach_lowered
+        tight = checker._tight
+        listed = checker._candidates[: checker._n_candidates].tolist()
+        near = [k for k in listed if tight[k] < D_I or tight[k] <= 0.0]
+        # measured by the first call: the pairs whose bound is not positive (no bound to use)
+        low_pairs = [k for k in near if tight[k] > 0.0 or checker._exact_m[k] < D_I]
+        d_ex, r_ex = checker.near_reach(q, dq, D_I)
+        assert not checker.near_reach_lowered
+        exact = checker._exact_m
+        ex_pairs = [k for k in near if exact[k] < D_I]
+        assert len(d_low) == len(low_pairs) and len(d_ex) == len(ex_pairs)
+        assert used == any(tight[k] > 0.0 for k in near)
+        by_pair = dict(zip(low_pairs, zip(d_low, r_low, strict=True), strict=True))
+        for k, d, r in zip(ex_pairs, d_ex, r_ex, strict=True):
+            assert by_pair[k][0] <= d
+            assert by_pair[k][1] == r
+        for k in set(low_pairs) - set(ex_pairs):
+            assert not exact[k] < D_I  # listed by its bound only: not within d_i
+        lowered += used
+        if met_within_rows(d_low, r_low, D_I, D_S, XI, DT):
+            passed += 1
+            assert met_within_rows(d_ex, r_ex, D_I, D_S, XI, DT)
+    assert lowered > 20 and passed > 5

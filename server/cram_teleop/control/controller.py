@@ -466,11 +466,15 @@ class Controller:
         conditions = self._conditions(now, harmonic, saturated)
         if code is None:
             code = classify(activity, conditions)
-        if m is None and code is not s.last_code:
+        published = self._detail or code is not s.last_code
+        if m is None and published:
             # the loop publishes every change of code, also on ticks without detail: such a
             # status must carry its measures too (readers take the newest status as a whole)
             m = measures.all_measures(J[self._block_index], self._W)
         s.last_code = code
+        # the exact clearance as the measures: on the ticks the loop may publish (the guard
+        # computes it then when its step did not need it, `control.space`)
+        clearance = self.clearance if published else None
         return Status.of(
             tick=s.tick,
             time=now,
@@ -496,7 +500,7 @@ class Controller:
             conditions=conditions,
             drive_fault=s.drive_fault,
             drive_faults=self._fault_counts(),
-            clearance=self.clearance,
+            clearance=clearance,
             environment=None if self._space is None else self._space.environment_name,
             environment_version=s.environment_version,
         )

@@ -16,12 +16,17 @@ With an environment loaded, the controller hands each tick's step to `SpaceGuard
    can be, without the rows' gradients: each near pair's distance can change, to first
    order, by at most its points' motion under the step (lever arms, `core._reach`), and
    where that is within what its row allows, the row is met whatever its gradient.
-2. **Guard**: the clearance of the resulting configuration is computed exactly; a command
-   that would bring it below the security distance d_s is not published: the command holds
-   the previous configuration (COLLISION_STOP). The one exception is a configuration that
-   is already below d_s (reached only by a sync to the measured position, or by raising
-   d_s): from there, steps that increase the clearance are allowed, so that the arm can
-   leave. Every command published from a configuration at or above d_s is at or above d_s.
+2. **Guard**: a command that would bring the clearance of the resulting configuration below
+   the security distance d_s is not published: the command holds the previous configuration
+   (COLLISION_STOP). Where the broad phase's least bound (`CollisionChecker.least_bound`,
+   no coal) is at least d_s plus coal's tolerance, every pair's exact distance is at least
+   d_s, as the exact clearance would show: the step is admitted without it, and the exact
+   clearance is computed only when read (`SpaceGuard.clearance`: the status, on the ticks
+   it may be published). Else the clearance is computed exactly and decides. The one
+   exception is a configuration that is already below d_s (reached only by a sync to the
+   measured position, or by raising d_s): from there, steps that increase the clearance
+   are allowed, so that the arm can leave. Every command published from a configuration
+   at or above d_s is at or above d_s.
 
 One guard per controller, used from its thread only (the checker holds workspaces).
 """
@@ -34,7 +39,7 @@ from typing import NamedTuple
 import numpy as np
 
 from cram_teleop.core.clearance import Clearance
-from cram_teleop.core.collision import CollisionChecker, NearPairs
+from cram_teleop.core.collision import COAL_TOLERANCE_M, CollisionChecker, NearPairs
 from cram_teleop.core.damper import (
     Projection,
     clearance_null_step,
@@ -78,15 +83,37 @@ class SpaceGuard:
         checker: the robot's and the environment's pairs.
         q: the commanded configuration at the start (n,).
 
-    Attributes:
-        clearance: the clearance of the commanded configuration (kept in step with it by
-            `observe` and `step`).
+    The commanded configuration is kept with either its exact clearance or, where the broad
+    phase shows every pair at least d_s apart without coal (`step`), only that bound; the
+    exact clearance (`clearance`) is then computed when it is read.
     """
 
     def __init__(self, checker: CollisionChecker, q: np.ndarray) -> None:
         self.checker = checker
-        self.clearance: Clearance = checker.clearance(q)
+        self._q = q
+        self._clearance: Clearance | None = checker.clearance(q)  # None: not computed
+        # a lower bound of every coal distance at `_q` less COAL_TOLERANCE_M (the exact
+        # minimum, or the broad phase's least bound), and whether it is the exact one
+        self._least_m, self._least_exact = self._clearance.min_m, True
         self._near: tuple[np.ndarray, NearPairs] | None = None  # this tick's pairs
+
+    @property
+    def clearance(self) -> Clearance:
+        """The clearance of the commanded configuration (kept in step with it by `observe`
+        and `step`), exact: computed here when `step` did not need it."""
+        if self._clearance is None:
+            self._clearance = self.checker.clearance(self._q)
+            self._least_m, self._least_exact = self._clearance.min_m, True
+        return self._clearance
+
+    def _within(self, d_i: float) -> bool:
+        """Whether some pair may be nearer than d_i at the commanded configuration: its
+        exact clearance is below d_i, or, when it was not computed, the broad phase's least
+        bound is below d_i + coal's tolerance (where it is not, every coal distance is at
+        least d_i, as the exact clearance would have shown)."""
+        if self._least_exact:
+            return self._least_m < d_i
+        return self._least_m < d_i + COAL_TOLERANCE_M
 
     def _pairs(self, q: np.ndarray, d_i: float) -> NearPairs:
         """The pairs within d_i at q with their gradients, computed once per tick."""
@@ -108,7 +135,7 @@ class SpaceGuard:
         gain `rate` [1/s], shortened to stay within the step box; `dq` itself when the rate
         is 0 or no pair is within d_i (`distances` = (d_i, d_s) [m])."""
         d_i, d_s = distances
-        if rate == 0.0 or not self.clearance.min_m < d_i:
+        if rate == 0.0 or not self._within(d_i):
             return dq
         near = self._pairs(q, d_i)
         if not near.distances_m.shape[0]:
@@ -139,7 +166,8 @@ class SpaceGuard:
 
     def observe(self, q: np.ndarray) -> None:
         """The commanded configuration became `q` outside a step (a sync to the drive)."""
-        self.clearance = self.checker.clearance(q)
+        self._q, self._clearance = q, self.checker.clearance(q)
+        self._least_m, self._least_exact = self._clearance.min_m, True
 
     def step(
         self,
@@ -160,7 +188,7 @@ class SpaceGuard:
         Args:
             robot: the robot (forward kinematics for the speed check).
             limits: the joint limits in force.
-            q: the commanded configuration (n,), whose clearance is `self.clearance`.
+            q: the commanded configuration (n,), the guard's (`self.clearance`'s).
             q_next: the controller's next configuration (n,), `q + dq` within the limits.
             dq: the controller's step (n,).
             dt: the tick period [s].
@@ -175,7 +203,7 @@ class SpaceGuard:
         """
         d_i, d_s, xi = distances
         limited = False
-        if self.clearance.min_m < d_i and not self._met(q, dq, dt, distances):
+        if self._within(d_i) and not self._met(q, dq, dt, distances):
             near = self._pairs(q, d_i)
             rows = damper_rows(*near, d_i, d_s, xi, dt)
             scaled = None
@@ -194,10 +222,23 @@ class SpaceGuard:
                     q_next = np.clip(q + p, limits.q_min, limits.q_max)
                     dq = q_next - q
         self._near = None
+        least = self.checker.least_bound(q_next)
+        if least > 0.0 and least >= d_s + COAL_TOLERANCE_M:
+            # every coal distance at q_next is >= least - tolerance >= d_s: the exact
+            # clearance would not hold the step; it is computed when read
+            self._q, self._clearance = q_next, None
+            self._least_m, self._least_exact = least, False
+            return SpaceStep(q_next, dq, limited, False)
         c = self.checker.clearance(q_next)
-        if c.min_m < d_s and not c.min_m > self.clearance.min_m:
-            return SpaceStep(q.copy(), np.zeros_like(q), limited, True)
-        self.clearance = c
+        if c.min_m < d_s:
+            # held unless it increases the clearance of q, which, when not computed, the
+            # broad phase showed at least d_s (> c.min_m)
+            if self._least_exact and c.min_m > self._least_m:
+                pass
+            else:
+                return SpaceStep(q.copy(), np.zeros_like(q), limited, True)
+        self._q, self._clearance = q_next, c
+        self._least_m, self._least_exact = c.min_m, True
         return SpaceStep(q_next, dq, limited, False)
 
     def _met(self, q: np.ndarray, dq: np.ndarray, dt: float, distances) -> bool:
@@ -207,9 +248,17 @@ class SpaceGuard:
         rows would be met and the step kept as it is; False: not shown (the rows are built
         and tested)."""
         d_i, d_s, xi = distances
-        near = self.checker.near_reach(q, dq, d_i)
+        # first with the broad phase's bounds for the pairs coal has not measured at q: a
+        # row's allowance -b grows with the distance, so what they meet the pairs' own
+        # rows meet (and a listed pair that is not within d_i has no row at all)
+        near = self.checker.near_reach(q, dq, d_i, lower=True)
         if near is None:
             return False
+        if met_within_rows(near[0], near[1], d_i, d_s, xi, dt):
+            return True
+        if not self.checker.near_reach_lowered:
+            return False  # the exact distances already
+        near = self.checker.near_reach(q, dq, d_i)
         return met_within_rows(near[0], near[1], d_i, d_s, xi, dt)
 
     def _project(self, robot, limits, q, dq, dt, box, J, speeds, rows) -> np.ndarray | None:

@@ -299,7 +299,7 @@ class Status:
         default=None,
         metadata=wire(
             "the commanded configuration's clearance: the nearest pair (null without an "
-            "environment)",
+            "environment, and on ticks without detail whose code did not change)",
             json=CLEARANCE,
             nullable=True,
         ),

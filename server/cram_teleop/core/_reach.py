@@ -93,6 +93,7 @@ _W1 = nt.Array(nt.float64, 1, "A")
         _I1,
         _F1,
         nt.float64,
+        nt.float64,
         _W1,
         _W1,
         nt.Array(nt.int64, 1, "A"),
@@ -100,7 +101,9 @@ _W1 = nt.Array(nt.float64, 1, "A")
     cache=True,
     nogil=True,
 )
-def pair_reach(listed, n_listed, tight, exact, levers, pa, pb, dq, within_m, d, reach, missing):
+def pair_reach(
+    listed, n_listed, tight, exact, levers, pa, pb, dq, within_m, lower, d, reach, missing
+):
     """The pairs nearer than `within_m` among the first `n_listed` of `listed` (the broad
     phase's candidates, every pair that can be), in that order: their exact distance
     `exact[k]` into `d` and the bound of their rate under the step `dq`, the sum of their
@@ -108,12 +111,18 @@ def pair_reach(listed, n_listed, tight, exact, levers, pa, pb, dq, within_m, d, 
     bound is below `within_m` (or not positive) and whose exact distance is not known yet
     (NaN) goes into `missing` instead.
 
+    With `lower` not NaN, such a candidate whose tight bound t is positive is taken with
+    t - `lower` in `d` instead (a lower bound of its exact distance when `lower` is coal's
+    tolerance: the damper's allowance of a row, increasing in the distance, is then no larger
+    than its own), and `missing[0]` is set to the number of candidates so taken; only the
+    ones whose bound is not positive are missing.
+
     Returns:
         The number of near pairs, or minus the number of missing ones (then `d` and `reach`
         are incomplete: compute those and call again).
     """
     n_v = dq.shape[0]
-    m = n_missing = 0
+    m = n_missing = n_lower = 0
     for i in range(n_listed):
         k = listed[i]
         t = tight[k]
@@ -121,9 +130,13 @@ def pair_reach(listed, n_listed, tight, exact, levers, pa, pb, dq, within_m, d, 
             continue
         e = exact[k]
         if e != e:  # NaN: not computed at these placements
-            missing[n_missing] = k
-            n_missing += 1
-            continue
+            if lower == lower and t > 0.0:
+                e = t - lower  # its bound: below within_m
+                n_lower += 1
+            else:
+                missing[n_missing] = k
+                n_missing += 1
+                continue
         if not e < within_m:
             continue
         r = 0.0
@@ -133,4 +146,8 @@ def pair_reach(listed, n_listed, tight, exact, levers, pa, pb, dq, within_m, d, 
         d[m] = e
         reach[m] = r
         m += 1
-    return -n_missing if n_missing else m
+    if n_missing:
+        return -n_missing
+    if lower == lower:
+        missing[0] = n_lower
+    return m

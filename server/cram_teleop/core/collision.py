@@ -47,7 +47,14 @@ from cram_teleop.core.environment import Environment, StartInCollision
 from cram_teleop.core.robot import Robot
 from cram_teleop.errors import InvalidInput, RobotModelError
 
-__all__ = ["Clearance", "CollisionChecker", "NearPairs", "PairDistance", *_environment.__all__]
+__all__ = [
+    "COAL_TOLERANCE_M",
+    "Clearance",
+    "CollisionChecker",
+    "NearPairs",
+    "PairDistance",
+    *_environment.__all__,
+]
 """The checker's names, and `core.environment`'s (re-exported: `collision.load_environment`
 and the others still work)."""
 
@@ -60,6 +67,14 @@ def __getattr__(name: str):
 
 _INVARIANT_SAMPLES = 32
 _INVARIANT_M = 1e-6  # [m]: a pair whose distance moves less than this is invariant
+COAL_TOLERANCE_M = 1e-6
+"""[m] coal's distance tolerance: its GJK (Pinocchio's default request) stops within a
+relative gap of 1e-6 of the distance, so a computed distance of two separate shapes below
+1 m is above their true distance less this (the value it returns is the gap's upper end, the
+norm of a point of the Minkowski difference: not below the true one but for rounding). The
+guard's certificate `least_bound` >= d_s + this (d_s < 1 m) and the damper's test with
+bounds (`near_reach(lower=True)`) rest on it; tests/core/test_broad_phase.py checks every
+positive tight bound against coal's distances on random configurations."""
 _BOUND_MARGIN_M = 1e-4
 """[m] taken off the box and capsule bounds: 100 times coal's GJK tolerance (1e-6 m), so
 that a pair whose computed distance is below a threshold is never left out by them."""
@@ -272,10 +287,13 @@ class CollisionChecker:
         self._n_candidates, self._k_min = 0, -1
         self._cutoff_m = _CANDIDATE_M  # raised to the largest `within_m` of `near_rows`
         self._listed_m = math.nan  # the cutoff of the candidates listed at `_placed_at`
-        # The placements of `_update`'s last q (its bytes; None: unknown) and the exact
-        # results computed at them, per pair: the guard's clearance of a tick's new
-        # configuration and the next tick's damper rows are at the same q.
+        # The bounds of `_update`'s last q (its bytes; None: unknown) and the exact results
+        # computed at it, per pair: the guard's clearance of a tick's new configuration and
+        # the next tick's damper rows are at the same q. The shapes are placed at it (for
+        # coal) only when a first exact distance is asked for (`_place`).
         self._placed_at: bytes | None = None
+        self._q_at = np.zeros(model.nq)  # that q
+        self._shapes_at: bytes | None = None  # the q of `_gdata`'s placements
         self._jacobians_at: bytes | None = None  # the q of `_data`'s joint Jacobians
         self._joint_of = [o.parentJoint for o in gm.geometryObjects]
         # Each shape's joint's support: 1 in the columns of the joints that move it (none
@@ -294,7 +312,8 @@ class CollisionChecker:
         self._exact: dict[int, object] = {}
         self._exact_m = np.full(len(pairs), np.nan)  # their distances (NaN: not computed)
         self._reach_out = (np.empty(len(pairs)), np.empty(len(pairs)))
-        self._missing = np.empty(len(pairs), dtype=np.int64)
+        self._missing = np.empty(max(1, len(pairs)), dtype=np.int64)
+        self.near_reach_lowered = False  # `near_reach` listed a bound (its last call)
         # The robot's fixed geometry against the environment: checked once.
         if static:
             pin.updateGeometryPlacements(model, self._data, gm, self._gdata, pin.neutral(model))
@@ -347,19 +366,20 @@ class CollisionChecker:
     # --- queries ----------------------------------------------------------------------
 
     def _update(self, q: np.ndarray) -> np.ndarray:
-        """Place every shape at q; returns each pair's lower bound of the distance [m] by
+        """The broad phase at q; returns each pair's lower bound of the distance [m] by
         the bounding spheres (the tighter one, with the obstacles' boxes, in `_tight`).
+        The shapes are placed at q for coal by the first exact distance (`_place`).
 
-        Nothing is recomputed when q is bit for bit the last q placed: the placements, the
-        bounds and the exact distances already computed at it stay (they are functions of
-        q alone)."""
+        Nothing is recomputed when q is bit for bit the last q: the placements, the bounds
+        and the exact distances already computed at it stay (they are functions of q
+        alone)."""
         q = np.asarray(q, dtype=float)
         key = q.tobytes()
         if key != self._placed_at:
             self._placed_at = self._jacobians_at = None  # until both are done
             self._exact.clear()
             self._exact_m.fill(np.nan)
-            pin.updateGeometryPlacements(self._model, self._data, self.geometry, self._gdata, q)
+            self._q_at[:] = q
             self._bounds(q)
             self._placed_at = key
         elif self._listed_m != self._cutoff_m:  # the cutoff was raised: listed anew
@@ -373,10 +393,18 @@ class CollisionChecker:
         )
         self._listed_m = self._cutoff_m
 
+    def _place(self) -> None:
+        """Place every shape at `_update`'s q (for coal), unless they are already."""
+        if self._shapes_at != self._placed_at:
+            q = self._q_at
+            pin.updateGeometryPlacements(self._model, self._data, self.geometry, self._gdata, q)
+            self._shapes_at = self._placed_at
+
     def _exact_distance(self, k: int):
-        """Pair k's coal distance result at the placements of `_update`, computed once."""
+        """Pair k's coal distance result at `_update`'s q, computed once."""
         r = self._exact.get(k)
         if r is None:
+            self._place()
             r = self._exact[k] = pin.computeDistance(self.geometry, self._gdata, k)
             self._exact_m[k] = r.min_distance
         return r
@@ -520,12 +548,19 @@ class CollisionChecker:
         return NearPairs(d, self._gradients(q, ks, results))
 
     def near_reach(
-        self, q: np.ndarray, dq: np.ndarray, within_m: float
+        self, q: np.ndarray, dq: np.ndarray, within_m: float, *, lower: bool = False
     ) -> tuple[np.ndarray, np.ndarray] | None:
         """The distances of the pairs nearer than `within_m` at q, the pairs of `near_rows`
         in the broad phase's order, and for each a bound of |(dd/dq) . dq| [m] without its
         gradient: the first-order motion of its two shapes' points under the step `dq`,
         sum_j |dq_j| lever_j (`core._reach`).
+
+        With `lower`, a pair whose exact distance is not known at q yet and whose tight
+        bound t is positive is not given to coal: it is listed with t - `COAL_TOLERANCE_M`
+        instead (a lower bound of coal's distance, see `least_bound`; the pair may be one
+        that is not within `within_m` at all), so that the distances are lower bounds of
+        those of the pairs they stand for, and the pairs a superset. `near_reach_lowered`
+        says whether any bound was listed.
 
         Returns:
             (distances (m,), bounds (m,)), or None when the robot's levers are not bounded.
@@ -537,11 +572,28 @@ class CollisionChecker:
         d, reach = self._reach_out
         args = (self._candidates, self._n_candidates, self._tight, self._exact_m, self._lever)
         while True:
-            m = pair_reach(*args, self._pa, self._pb, dq, within_m, d, reach, self._missing)
+            by = COAL_TOLERANCE_M if lower else math.nan
+            m = pair_reach(*args, self._pa, self._pb, dq, within_m, by, d, reach, self._missing)
             if m >= 0:
+                self.near_reach_lowered = lower and bool(self._missing[0])
                 return d[:m].copy(), reach[:m].copy()
             for k in self._missing[:-m].tolist():
                 self._exact_distance(k)
+
+    def least_bound(self, q: np.ndarray) -> float:
+        """The least of the broad phase's tight bounds over every pair at q [m] (inf: no
+        pairs), without coal. When positive it is at most the clearance (the exact minimum)
+        plus coal's tolerance `COAL_TOLERANCE_M`: each tight bound is a lower bound of its
+        pair's true distance (the shapes lie inside their spheres, boxes and capsules;
+        the box and capsule bounds are also lowered by `_BOUND_MARGIN_M`), and coal's
+        distance of separate shapes is above the true one less its tolerance. Not a bound
+        of a penetration depth (a negative value says only that some pair may touch).
+
+        Args:
+            q: joint vector (n,) [m or rad]; trusted.
+        """
+        self._update(q)
+        return math.inf if self._k_min < 0 else float(self._tight[self._k_min])
 
     def _raise_cutoff(self, within_m: float) -> None:
         """The candidates' cutoff raised to `within_m` (finite): the damper's d_i, whose
@@ -553,7 +605,7 @@ class CollisionChecker:
     def distances_unfiltered(self, q: np.ndarray) -> np.ndarray:
         """Every pair's distance through `pin.computeDistances` (no broad phase), (n_pairs,)
         [m]: the reference the broad phase is measured against."""
-        self._placed_at = self._jacobians_at = None  # overwritten here
+        self._placed_at = self._jacobians_at = self._shapes_at = None  # overwritten here
         self._exact.clear()
         self._exact_m.fill(np.nan)
         pin.computeDistances(self._model, self._data, self.geometry, self._gdata, q)
