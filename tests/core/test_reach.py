@@ -194,3 +194,24 @@ def test_with_lower_bounds_the_distances_are_at_most_the_exact_ones_and_the_pair
             passed += 1
             assert met_within_rows(d_ex, r_ex, D_I, D_S, XI, DT)
     assert lowered > 20 and passed > 5
+
+
+def test_reach_met_decides_as_met_within_rows_of_near_reach(robot):
+    """`reach_met` is `met_within_rows(*near_reach(q, dq, d_i), ...)` in one compiled call
+    (the same operations, so the same decision, not only a consistent one), also when its
+    first try with the bounds is not enough: steps of several sizes, about half of them met,
+    on configurations near the bay's walls, each against a checker that has measured nothing
+    at q (the bounds tried first) and the exact path of a second checker."""
+    tried = CollisionChecker(robot, collision.load_environment(BAY_URDF))
+    checker_b = CollisionChecker(robot, collision.load_environment(BAY_URDF))
+    rng = np.random.default_rng(21)
+    decided = {True: 0, False: 0}
+    for q in _bay_configurations(robot, 150, 22):
+        for size in (1e-5, 1e-4, 1e-3):
+            dq = rng.normal(0.0, size, size=q.shape)
+            got = tried.reach_met(q, dq, (D_I, D_S, XI, DT))
+            d, reach = checker_b.near_reach(q, dq, D_I)
+            want = met_within_rows(d, reach, D_I, D_S, XI, DT)
+            assert got == want
+            decided[want] += 1
+    assert decided[True] > 50 and decided[False] > 50

@@ -44,7 +44,6 @@ from cram_teleop.core.damper import (
     Projection,
     clearance_null_step,
     damper_rows,
-    met_within_rows,
     project_step,
     satisfied,
     scale_step,
@@ -244,22 +243,13 @@ class SpaceGuard:
     def _met(self, q: np.ndarray, dq: np.ndarray, dt: float, distances) -> bool:
         """Whether `dq` meets every damper row, shown without the rows' gradients: the
         step's first-order motion of each near pair's points (`near_reach`) is within what
-        its row allows (`core.damper.met_by_reach`, in floats: `met_within_rows`). Then the
-        rows would be met and the step kept as it is; False: not shown (the rows are built
-        and tested)."""
+        its row allows (`core.damper.met_by_reach`, as `met_within_rows`, compiled:
+        `CollisionChecker.reach_met`, first with the broad phase's bounds of the pairs coal
+        has not measured: a row's allowance grows with the distance, so what they meet the
+        pairs' own rows meet). Then the rows would be met and the step kept as it is; False:
+        not shown (the rows are built and tested)."""
         d_i, d_s, xi = distances
-        # first with the broad phase's bounds for the pairs coal has not measured at q: a
-        # row's allowance -b grows with the distance, so what they meet the pairs' own
-        # rows meet (and a listed pair that is not within d_i has no row at all)
-        near = self.checker.near_reach(q, dq, d_i, lower=True)
-        if near is None:
-            return False
-        if met_within_rows(near[0], near[1], d_i, d_s, xi, dt):
-            return True
-        if not self.checker.near_reach_lowered:
-            return False  # the exact distances already
-        near = self.checker.near_reach(q, dq, d_i)
-        return met_within_rows(near[0], near[1], d_i, d_s, xi, dt)
+        return bool(self.checker.reach_met(q, dq, (d_i, d_s, xi, dt)))
 
     def _project(self, robot, limits, q, dq, dt, box, J, speeds, rows) -> np.ndarray | None:
         """The nearest step to `dq` meeting the rows (problem (2) of `core.damper`), within

@@ -24,7 +24,15 @@ import pinocchio as pin
 from numba import njit
 from numba import types as nt
 
-__all__ = ["LEVER_SLACK_M", "joint_levers", "pair_reach"]
+__all__ = [
+    "LEVER_SLACK_M",
+    "MET",
+    "NOT_MET",
+    "NOT_SHOWN",
+    "joint_levers",
+    "pair_reach",
+    "pair_reach_met",
+]
 
 LEVER_SLACK_M = 1e-3
 """[m] added to each revolute lever: coal's nearest points lie on the shapes within its
@@ -151,3 +159,88 @@ def pair_reach(
     if lower == lower:
         missing[0] = n_lower
     return m
+
+
+MET, NOT_MET, NOT_SHOWN = 1, 0, 2
+"""`pair_reach_met`'s outcomes (beside minus the number of missing pairs)."""
+
+
+@njit(
+    nt.int64(
+        _I1,
+        nt.int64,
+        _F1,
+        _F1,
+        _F2,
+        _I1,
+        _I1,
+        _F1,
+        nt.float64,
+        nt.float64,
+        nt.float64,
+        nt.float64,
+        nt.float64,
+        nt.float64,
+        nt.Array(nt.int64, 1, "A"),
+    ),
+    cache=True,
+    nogil=True,
+)
+def pair_reach_met(
+    listed,
+    n_listed,
+    tight,
+    exact,
+    levers,
+    pa,
+    pb,
+    dq,
+    within_m,
+    lower,
+    neg,
+    span,
+    security,
+    grow,
+    missing,
+):
+    """`pair_reach`'s pairs and bounds (the same arguments, the same values), tested as they
+    come against the damper's allowance in the operations and order of
+    `core.damper.met_within_rows` (`neg` = -xi dt, `span` = d_i - d_s, `security` = d_s,
+    `grow` = 1 + REACH_ROUNDING): a near pair of distance d and reach r meets its row when
+    r * grow <= -(neg * (d - security) / span).
+
+    Returns:
+        MET: every near pair meets it; NOT_MET: a pair of known exact distance does not (the
+        exact test fails on it too); NOT_SHOWN: a pair taken by its bound (`lower`) does not
+        (the exact test may pass); or minus the number of missing pairs (in `missing`:
+        compute those and call again), as `pair_reach`.
+    """
+    n_missing = 0
+    for i in range(n_listed):  # the pairs to measure first: no bound to take
+        k = listed[i]
+        t = tight[k]
+        unmeasured = (t < within_m or t <= 0.0) and exact[k] != exact[k]
+        if unmeasured and not (lower == lower and t > 0.0):
+            missing[n_missing] = k
+            n_missing += 1
+    if n_missing:
+        return -n_missing
+    n_v = dq.shape[0]
+    for i in range(n_listed):
+        k = listed[i]
+        t = tight[k]
+        if not (t < within_m or t <= 0.0):
+            continue
+        e = exact[k]
+        by_bound = e != e  # NaN: not computed at these placements, its bound (positive)
+        if by_bound:
+            e = t - lower
+        if not e < within_m:
+            continue
+        r = 0.0
+        for c in range(n_v):
+            step = abs(dq[c])
+            r += (levers[pa[k], c] + levers[pb[k], c]) * step
+        if not r * grow <= -(neg * (e - security) / span):
+            return NOT_SHOWN if by_bound else NOT_MET
+    return MET

@@ -40,9 +40,10 @@ import pinocchio as pin
 from cram_teleop.core import description
 from cram_teleop.core import environment as _environment
 from cram_teleop.core._broad_phase import lower_bounds as _lower_bounds
-from cram_teleop.core._reach import joint_levers, pair_reach
+from cram_teleop.core._reach import MET, NOT_SHOWN, joint_levers, pair_reach, pair_reach_met
 from cram_teleop.core._rows import pair_gradients as _pair_gradients
 from cram_teleop.core.clearance import Clearance
+from cram_teleop.core.damper import REACH_ROUNDING
 from cram_teleop.core.environment import Environment, StartInCollision
 from cram_teleop.core.robot import Robot
 from cram_teleop.errors import InvalidInput, RobotModelError
@@ -578,6 +579,44 @@ class CollisionChecker:
                 self.near_reach_lowered = lower and bool(self._missing[0])
                 return d[:m].copy(), reach[:m].copy()
             for k in self._missing[:-m].tolist():
+                self._exact_distance(k)
+
+    def reach_met(
+        self, q: np.ndarray, dq: np.ndarray, damper: tuple[float, float, float, float]
+    ) -> bool | None:
+        """Whether the step `dq` meets every damper row at q, shown without the rows'
+        gradients: `core.damper.met_within_rows` of `near_reach(q, dq, d_i)` in one compiled
+        call (`core._reach.pair_reach_met`, the same operations in the same order), tried
+        first with the tight bounds of the pairs coal has not measured (`near_reach`'s
+        `lower`: what they meet, the exact distances meet) and with the exact distances
+        only where a bound fails. The pairs measured at q are those `near_reach` measures.
+
+        Args:
+            q: joint vector (n,); trusted.
+            dq: the step (n,).
+            damper: (d_i, d_s, xi, dt): influence and security distances [m], gain [m/s],
+                period [s].
+
+        Returns:
+            True: met (the rows would be); False: not shown; None: the robot's levers are
+            not bounded.
+        """
+        if self._lever is None:
+            return None
+        d_i, d_s, xi, dt = damper
+        self._raise_cutoff(d_i)
+        self._update(q)
+        args = (self._candidates, self._n_candidates, self._tight, self._exact_m, self._lever)
+        rest = (-xi * dt, d_i - d_s, d_s, 1.0 + REACH_ROUNDING, self._missing)
+        by = COAL_TOLERANCE_M
+        while True:
+            r = pair_reach_met(*args, self._pa, self._pb, dq, d_i, by, *rest)
+            if r == NOT_SHOWN:
+                by = math.nan  # the exact distances of every near pair
+                continue
+            if r >= 0:
+                return r == MET
+            for k in self._missing[:-r].tolist():
                 self._exact_distance(k)
 
     def least_bound(self, q: np.ndarray) -> float:
