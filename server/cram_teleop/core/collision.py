@@ -293,7 +293,6 @@ class CollisionChecker:
         # the next tick's damper rows are at the same q. The shapes are placed at it (for
         # coal) only when a first exact distance is asked for (`_place`).
         self._placed_at: bytes | None = None
-        self._q_at = np.zeros(model.nq)  # that q
         self._shapes_at: bytes | None = None  # the q of `_gdata`'s placements
         self._jacobians_at: bytes | None = None  # the q of `_data`'s joint Jacobians
         self._joint_of = [o.parentJoint for o in gm.geometryObjects]
@@ -380,7 +379,6 @@ class CollisionChecker:
             self._placed_at = self._jacobians_at = None  # until both are done
             self._exact.clear()
             self._exact_m.fill(np.nan)
-            self._q_at[:] = q
             self._bounds(q)
             self._placed_at = key
         elif self._listed_m != self._cutoff_m:  # the cutoff was raised: listed anew
@@ -397,7 +395,7 @@ class CollisionChecker:
     def _place(self) -> None:
         """Place every shape at `_update`'s q (for coal), unless they are already."""
         if self._shapes_at != self._placed_at:
-            q = self._q_at
+            q = np.frombuffer(self._placed_at, dtype=float)  # `_update`'s q, bit for bit
             pin.updateGeometryPlacements(self._model, self._data, self.geometry, self._gdata, q)
             self._shapes_at = self._placed_at
 
