@@ -3,9 +3,9 @@
 Runs scenarios (b) (the wing bay, far from its walls) and (c) (the bay and a wall 30 mm in
 front of the tip) of `bench_space_tick.py`, the same controller and targets, and records:
 
-- how many ticks the guard's reach test (`SpaceGuard._met`: `CollisionChecker.near_reach`
-  and `core.damper.met_within_rows`) decides without the damper's rows, of the ticks that
-  ask it (the commanded clearance below d_i);
+- how many ticks the guard's reach test (`SpaceGuard._met`: `CollisionChecker.reach_met`,
+  the operations of `core.damper.met_within_rows` compiled) decides without the damper's
+  rows, of the ticks that ask it (some pair may be within d_i);
 - each problem the damper's projection (`core.damper.project_step`) solves and changes the
   step on (a binding tick), then, after the run, solves every recorded problem again with
   the compiled projection (`core._active_set`) and with its former NumPy implementation
