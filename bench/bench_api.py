@@ -6,6 +6,15 @@ one per thread) and prints requests per second, p50/p99 latency and the server (
 process's CPU time per request for each endpoint (the last only for a server it started)::
 
     .venv/bin/python bench/bench_api.py --requests 2000 --concurrency 4 [--client stdlib] [--threads]
+    .venv/bin/python bench/bench_api.py --client wrk --seconds 10 --concurrency 4
+
+`--client wrk` sends the load with `wrk` (C, one thread, `--concurrency` keep-alive
+connections, for `--seconds` per endpoint; Debian: `apt-get install wrk`) instead of
+Python threads: a load generator that needs far less CPU per request than the server, so
+that on a 2-core machine the requests per second are the server's (with httpx or
+http.client the 4 threads' one GIL costs more per request than the server does). Its
+latencies are wrk's (p50, p99; no mean), and "client" is wrk's CPU (its user + system
+time from `wait4`).
 
 Server CPU is the user + system time of the serve process (its own threads; the controller
 and the drive simulator are other processes), read from /proc before and after the timed
@@ -25,7 +34,12 @@ import http.client
 import json
 import math
 import os
+import re
+import resource
+import shutil
 import statistics
+import subprocess
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -130,6 +144,58 @@ def run_load(
     return requests / wall, flat, cpu, wall
 
 
+WRK_UNITS_S = {"us": 1e-6, "ms": 1e-3, "s": 1.0, "m": 60.0}
+
+
+def _wrk_seconds(text: str) -> float:
+    value, unit = re.fullmatch(r"([0-9.]+)(us|ms|s|m)", text).groups()
+    return float(value) * WRK_UNITS_S[unit]
+
+
+def run_wrk(
+    url: str,
+    token: str,
+    seconds: float,
+    connections: int,
+    cpu_s: Callable[[], float] | None = None,
+    method: str = "GET",
+    json_body: dict | None = None,
+) -> tuple[float, dict[str, float], float, float, int, float]:
+    """`wrk` with `connections` keep-alive connections on one thread for `seconds`.
+
+    Returns:
+        (requests per second, latency percentiles [s] by "p50"/"p99", server CPU time [s]
+        while it ran (NaN when `cpu_s` is None), its wall time [s], requests, wrk's own
+        CPU time [s]). Exits when an answer is not 2xx or a socket error happened.
+    """
+    wrk = shutil.which("wrk")
+    if wrk is None:
+        raise SystemExit("--client wrk: wrk not found (Debian: apt-get install wrk)")
+    with tempfile.NamedTemporaryFile("w", suffix=".lua") as script:
+        script.write(f"wrk.method = {json.dumps(method)}\n")
+        if json_body is not None:
+            script.write('wrk.headers["Content-Type"] = "application/json"\n')
+            script.write(f"wrk.body = {json.dumps(json.dumps(json_body))}\n")
+        script.flush()
+        argv = [wrk, "-t1", f"-c{connections}", f"-d{seconds:g}s", "--latency", "-s"]
+        argv += [script.name, "-H", f"Authorization: Bearer {token}", url]
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
+        cpu0 = cpu_s() if cpu_s else math.nan
+        t0 = time.perf_counter()
+        out, _ = proc.communicate()
+        wall = time.perf_counter() - t0
+        cpu = (cpu_s() - cpu0) if cpu_s else math.nan
+    own = resource.getrusage(resource.RUSAGE_CHILDREN)  # cumulative: the caller diffs it
+    if proc.returncode != 0 or "Non-2xx" in out or "Socket errors" in out:
+        raise SystemExit(f"wrk: unexpected answers or errors:\n{out}")
+    n = int(re.search(r"(\d+) requests in", out).group(1))
+    lat = {
+        f"p{q}": _wrk_seconds(re.search(rf"^\s+{q}%\s+(\S+)", out, re.M).group(1)) for q in (50, 99)
+    }
+    # the measured window is wrk's whole run, its connecting and its end included
+    return n / wall, lat, cpu, wall, n, own.ru_utime + own.ru_stime
+
+
 def process_cpu_s(pid: int) -> float:
     """User + system CPU time [s] of process `pid` so far (Linux /proc; its own threads only)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -162,9 +228,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--concurrency", type=int, default=4, help="client threads (4)")
     parser.add_argument(
         "--client",
-        choices=sorted(CLIENTS),
+        choices=[*sorted(CLIENTS), "wrk"],
         default="httpx",
-        help="each thread's HTTP client: httpx (default) or the standard library's http.client",
+        help="each thread's HTTP client: httpx (default) or the standard library's "
+        "http.client; or wrk (a C load generator, another process)",
+    )
+    parser.add_argument(
+        "--seconds", type=float, default=10.0, help="with --client wrk: per endpoint (10)"
     )
     parser.add_argument(
         "--idle-s", type=float, default=3.0, help="background CPU measured this long (3 s)"
@@ -208,26 +278,45 @@ def main(argv: list[str] | None = None) -> int:
         for name, request, status in cases:
             own0 = time.process_time()
             threads0 = thread_cpu_s(pid) if args.threads and cpu_s else {}
-            rps, lat, cpu, wall = run_load(
-                request, base, token, args.requests, args.concurrency, status, cpu_s, args.client
-            )
-            own = time.process_time() - own0  # the load generator's CPU, its warm-up included
+            if args.client == "wrk":
+                wrk0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+                method, body = ("GET", None) if name.startswith("GET") else ("PUT", home)
+                path = base + name.split()[1]
+                rps, pct, cpu, wall, n, wrk_cpu = run_wrk(
+                    path, token, args.seconds, args.concurrency, cpu_s, method, body
+                )
+                own = wrk_cpu - (wrk0.ru_utime + wrk0.ru_stime)  # wrk's CPU
+                lat = None
+            else:
+                rps, lat, cpu, wall = run_load(
+                    request,
+                    base,
+                    token,
+                    args.requests,
+                    args.concurrency,
+                    status,
+                    cpu_s,
+                    args.client,
+                )
+                own = time.process_time() - own0  # this process's CPU, warm-up included
+                n = len(lat)
+                pct = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99))}
             if threads0:  # warm-up included, as for `own`
                 threads1 = thread_cpu_s(pid)
                 used = {k: v - threads0.get(k, 0.0) for k, v in threads1.items()}
-                by_thread.append((name, {k: 1e3 * v / len(lat) for k, v in used.items()}))
+                by_thread.append((name, {k: 1e3 * v / n for k, v in used.items()}))
             net = cpu - 1e-3 * idle_ms_per_s * wall
             rows.append(
                 (
                     name,
-                    len(lat),
+                    n,
                     rps,
-                    1e3 * float(np.percentile(lat, 50)),
-                    1e3 * float(np.percentile(lat, 99)),
-                    1e3 * statistics.fmean(lat),
-                    1e3 * cpu / len(lat),
-                    1e3 * net / len(lat),
-                    1e3 * own / len(lat),
+                    1e3 * pct["p50"],
+                    1e3 * pct["p99"],
+                    math.nan if lat is None else 1e3 * statistics.fmean(lat),
+                    1e3 * cpu / n,
+                    1e3 * net / n,
+                    1e3 * own / n,
                 )
             )
     finally:

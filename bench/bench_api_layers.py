@@ -7,17 +7,23 @@ Serves, in a subprocess each,
   (nothing but the protocol and the event loop),
 * `fastapi`: the same body from a FastAPI app with that one route returning
   `Response(content=bytes)`,
-* `api-routes`, `api-fast`: the real `create_app` (`fast_path=False` / `True`) over a
-  controller port holding one fixed status (a real controller's, the one the API tests use)
-  that records nothing: `GET /api/v1/state` and `PUT /api/v1/target` (the status never
-  changes, so its serialised part is built once; the real server's is rebuilt per status,
-  ~100 a second: `bench_api.py` measures that),
+* `api-routes`, `api-middleware`, `api-fast`: the real `create_app` over a controller port
+  holding one fixed status (a real controller's, the one the API tests use) that records
+  nothing: `GET /api/v1/state` and `PUT /api/v1/target` (the status never changes, so its
+  serialised part is built once; the real server's is rebuilt per status, ~100 a second:
+  `bench_api.py` measures that). `api-routes` is `fast_path=False` (FastAPI's routes answer
+  all), `api-fast` the default (GET /state answered by the protocol, `EarlyState`; PUT
+  /target by `FastPathMiddleware`), `api-middleware` the default without the protocol's
+  answer (GET /state by the middleware, as before it),
 
 under `uvicorn_config` (the limits of `http_server.py`) with `--http` h11 or httptools, and
-sends the same load as `bench_api.py` (its `run_load`), printing the server process's CPU
-time per request. The difference between rows is what a layer costs::
+sends the same load as `bench_api.py` (its `run_load`, or with `--client wrk` its
+`run_wrk` for `--seconds` per row: `wrk` must be installed, Debian `apt-get install wrk`),
+printing the server process's CPU time per request. The difference between rows is what a
+layer costs::
 
     .venv/bin/python bench/bench_api_layers.py --requests 3000 --rounds 2
+    .venv/bin/python bench/bench_api_layers.py --client wrk --seconds 5 --rounds 2
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ VARIANTS = (
     "fastapi/h11",
     "fastapi/httptools",
     "api-routes/httptools",
+    "api-middleware/httptools",
     "api-fast/httptools",
 )
 TOKEN = "bench-api-layers-token"
@@ -133,16 +140,20 @@ def serve(variant: str, port: int) -> None:
             return Response(content=BODY, media_type="application/json")
 
     elif kind.startswith("api-"):
-        app = api_app(fast_path=kind == "api-fast")
+        app = api_app(fast_path=kind != "api-routes")
+        if kind == "api-middleware":
+            del app.state.early_state  # the protocol then leaves GET /state to the app
     uvicorn.Server(uvicorn_config(app, "127.0.0.1", port, http=http)).run()
+
+
+POSE = {"position": [0.5, 0.5, 1.0], "wxyz": [1.0, 0.0, 0.0, 0.0]}
 
 
 def cases(variant: str) -> list[tuple[str, object, int]]:
     """(name, request, expected status) of each load a variant is measured under."""
     rows = [("GET /state", lambda h: h.get("/state"), 200)]
     if variant.startswith("api-"):
-        pose = {"position": [0.5, 0.5, 1.0], "wxyz": [1.0, 0.0, 0.0, 0.0]}
-        rows.append(("PUT /target", lambda h: h.put("/target", json=pose), 202))
+        rows.append(("PUT /target", lambda h: h.put("/target", json=POSE), 202))
     return rows
 
 
@@ -151,7 +162,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--requests", type=int, default=3000, help="per variant and round")
     parser.add_argument("--concurrency", type=int, default=4, help="client threads (4)")
     parser.add_argument("--rounds", type=int, default=2, help="each variant this often (2)")
-    parser.add_argument("--client", choices=("httpx", "stdlib"), default="stdlib")
+    parser.add_argument("--client", choices=("httpx", "stdlib", "wrk"), default="stdlib")
+    parser.add_argument("--seconds", type=float, default=5.0, help="per row with wrk (5)")
     parser.add_argument("--serve", help=argparse.SUPPRESS)  # the subprocess: VARIANT:PORT
     args = parser.parse_args(argv)
     if args.serve:
@@ -160,14 +172,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from bench_api import process_cpu_s, run_load
+    from bench_api import process_cpu_s, run_load, run_wrk
     from cram_teleop.testing import free_port
 
+    per_row = f"{args.seconds:g} s" if args.client == "wrk" else f"{args.requests} requests"
     print(
-        f"{args.requests} requests per row, {args.concurrency} keep-alive {args.client} "
+        f"{per_row} per row, {args.concurrency} keep-alive {args.client} "
         f"clients; {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}"
     )
-    print(f"{'round':<6} {'variant':<22} {'request':<12} {'req/s':>7} {'server CPU [ms]':>15}")
+    print(f"{'round':<6} {'variant':<24} {'request':<12} {'req/s':>7} {'server CPU [ms]':>15}")
     for r in range(1, args.rounds + 1):
         for variant in VARIANTS:
             port = free_port()
@@ -185,20 +198,34 @@ def main(argv: list[str] | None = None) -> int:
                         if time.monotonic() > deadline or proc.poll() is not None:
                             raise SystemExit(f"{variant}: the server did not start") from None
                         time.sleep(0.1)
+                base = f"http://127.0.0.1:{port}/api/v1"
+                cpu_s = lambda pid=proc.pid: process_cpu_s(pid)  # noqa: E731
                 for name, request, status in cases(variant):
-                    rps, lat, cpu, _ = run_load(
-                        request,
-                        f"http://127.0.0.1:{port}/api/v1",
-                        TOKEN,
-                        args.requests,
-                        args.concurrency,
-                        status,
-                        lambda pid=proc.pid: process_cpu_s(pid),
-                        args.client,
-                    )
+                    if args.client == "wrk":
+                        get = name.startswith("GET")
+                        rps, _, cpu, _, n, _ = run_wrk(
+                            base + name.split()[1],
+                            TOKEN,
+                            args.seconds,
+                            args.concurrency,
+                            cpu_s,
+                            "GET" if get else "PUT",
+                            None if get else POSE,
+                        )
+                    else:
+                        rps, lat, cpu, _ = run_load(
+                            request,
+                            base,
+                            TOKEN,
+                            args.requests,
+                            args.concurrency,
+                            status,
+                            cpu_s,
+                            args.client,
+                        )
+                        n = len(lat)
                     print(
-                        f"{r:<6} {variant:<22} {name:<12} {rps:>7.0f} "
-                        f"{1e3 * cpu / len(lat):>15.3f}",
+                        f"{r:<6} {variant:<24} {name:<12} {rps:>7.0f} {1e3 * cpu / n:>15.3f}",
                         flush=True,
                     )
             finally:

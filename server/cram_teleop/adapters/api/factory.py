@@ -22,7 +22,7 @@ from cram_teleop.adapters.api import (
     stream,
 )
 from cram_teleop.adapters.api.deps import ApiContext
-from cram_teleop.adapters.api.fast_path import FastPathMiddleware
+from cram_teleop.adapters.api.fast_path import EarlyState, FastPathMiddleware
 from cram_teleop.adapters.api.routes_console import mount_console
 from cram_teleop.adapters.api.routes_state import API_PREFIX
 from cram_teleop.adapters.api.security import (
@@ -43,6 +43,10 @@ Teleoperation API of CRAM (12-DoF cable-driven manipulator).
   `/api/v1/stream` takes `?token=` or the subprotocol `bearer.<token>`.
 * Mutating calls need the control lease (taken implicitly when free); `POST /stop` never does.
 """
+
+
+NO_TELEMETRY = {"tracing": False, "metrics": False, "logs": False}
+"""FastAPI's `telemetry` setting of the app: no spans, metrics or logs of its own."""
 
 
 def create_app(
@@ -78,7 +82,9 @@ def create_app(
         urdf_path: the robot's URDF with its collision geometry (CRAM's when None), for the
             check of a new environment against the current configuration.
         fast_path: answer the plain success of GET /state and PUT /target before FastAPI's
-            routing (`fast_path`; the same answers, cheaper). Off: the routes answer all.
+            routing (`fast_path`; the same answers, cheaper), and let `uvicorn_config`'s
+            protocol answer them itself (`app.state.early_state`, an `EarlyState`).
+            Off: the routes answer all.
 
     Returns:
         The FastAPI app; the API is under /api/v1, OpenAPI at /openapi.json and /docs.
@@ -106,12 +112,17 @@ def create_app(
         docs_url="/docs",
         redoc_url=None,
         openapi_url="/openapi.json",
+        # FastAPI's own OpenTelemetry hooks (FastAPI >= 0.16x; an older one ignores this):
+        # nothing here configures a provider, and finding that out read three environment
+        # variables on every request (~20 us; docs/benchmarks.md)
+        telemetry=NO_TELEMETRY,
     )
     app.state.cram = ctx
     errors.install(app)
     env_path = API_PREFIX + routes_environment.PATH
     if fast_path:  # added first: inside BodyGuardMiddleware, which sees the body before it
         app.add_middleware(FastPathMiddleware, ctx=ctx, prefix=API_PREFIX)
+        app.state.early_state = EarlyState(app, ctx, API_PREFIX, MAX_BODY_BYTES)
     app.add_middleware(
         BodyGuardMiddleware,
         max_bytes=MAX_BODY_BYTES,

@@ -29,11 +29,20 @@ with (before, `json.dumps`: `1e-05` where pydantic writes `0.00001`); pyproject 
 
 `tests/adapters/test_api_fast_path.py` checks that each answer is the route's, byte for byte.
 It runs inside `BodyGuardMiddleware` (the body's size, deadline and JSON limits come first).
+
+`EarlyState` gives the same answers earlier still, in the HTTP protocol itself
+(`http_server.GuardedHttpToolsProtocol`), as soon as a request is parsed whole: no ASGI
+task, scope, middleware or `send`. It takes the requests the fast path takes (minus some the
+protocol leaves to the app: module doc of `http_server`), with the same functions (for PUT,
+the body guard's JSON check first), and the protocol writes the headers uvicorn would write;
+`tests/adapters/test_api_early_state.py` compares its answers, byte for byte, with the
+routes' over a real socket.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Coroutine
 from typing import Annotated
 
 from fastapi import HTTPException
@@ -42,9 +51,10 @@ from starlette.requests import Request
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from cram_teleop.adapters.api.deps import DEFAULT_CLIENT_ID, ApiContext, require_enabled_entry
+from cram_teleop.adapters.api.jsonlimits import parse_json
 from cram_teleop.adapters.api.models import CLIENT_ID_PATTERN, Pose
 from cram_teleop.adapters.api.routes_target import not_waited
-from cram_teleop.adapters.api.security import replaying, require_token
+from cram_teleop.adapters.api.security import MAX_BODY_BYTES, replaying, require_token
 from cram_teleop.control.lease import LeaseHeld
 
 _CLIENT_ID = TypeAdapter(Annotated[str, Field(pattern=CLIENT_ID_PATTERN)])
@@ -63,6 +73,134 @@ def _headers_once(scope: Scope) -> dict[bytes, bytes] | None:
                 return None
             found[name] = value
     return found
+
+
+def _finished(coro: Coroutine):
+    """The result of a coroutine that never suspends, run to its end here (the token
+    dependency: FastAPI's `HTTPBearer.__call__` and `TokenBearer`'s check await nothing),
+    so that a synchronous caller (the protocol's early answer) uses that very function.
+
+    Raises:
+        RuntimeError: the coroutine suspended (it is closed): not a synchronous one.
+        whatever the coroutine raises.
+    """
+    try:
+        coro.send(None)
+    except StopIteration as done:
+        return done.value
+    coro.close()
+    raise RuntimeError(f"{coro!r} suspended: it cannot run synchronously")
+
+
+def _authorized(scope: Scope, headers: dict[bytes, bytes]) -> bool:
+    """Whether the routes' token dependency accepts the request (it raises a 401 when not:
+    the route is then to answer). `scope` needs its "headers" and "app" (the token)."""
+    if b"authorization" not in headers:
+        return False
+    try:
+        _finished(require_token(Request(scope)))
+    except HTTPException:
+        return False
+    return True
+
+
+def state_answer(ctx: ApiContext, scope: Scope) -> bytes | None:
+    """The body of `GET /state`'s 200, or None when the route is to answer (the request's
+    headers repeated or not authorised, no status, a status that does not validate)."""
+    headers = _headers_once(scope)
+    if headers is None or not _authorized(scope, headers):
+        return None
+    entry = ctx.status_entry()
+    if entry is None:
+        return None
+    try:
+        return ctx.state_json(entry)
+    except ValidationError:
+        return None
+
+
+def target_answer(ctx: ApiContext, scope: Scope, document: object) -> bytes | None:
+    """`put_target`'s 202 body for a request with this parsed JSON body when every check
+    passes (the target then sent), or None when the route is to answer (nothing done).
+    `scope` needs its "headers" and "app" (the token)."""
+    headers = _headers_once(scope)
+    if headers is None or headers.get(b"content-type") != _JSON:
+        return None
+    if not _authorized(scope, headers):
+        return None
+    raw_cid = headers.get(b"x-client-id")
+    cid = DEFAULT_CLIENT_ID if raw_cid is None else raw_cid.decode("latin-1")
+    if raw_cid is not None:
+        try:
+            _CLIENT_ID.validate_python(cid)
+        except ValidationError:
+            return None
+    try:
+        pose = Pose.model_validate(document)
+    except (ValueError, ValidationError):
+        return None
+    try:
+        status = require_enabled_entry(ctx).parsed
+        ctx.check_lease(cid)
+    except (HTTPException, LeaseHeld):
+        return None
+    target = pose.to_json()
+    ctx.client.send_target(target, cid)
+    return not_waited(target, status).model_dump_json(by_alias=True).encode()
+
+
+class EarlyState:
+    """`GET /state`'s 200 and `PUT /target`'s 202 as the HTTP protocol gives them, before
+    any ASGI (module doc).
+
+    Args:
+        app: the FastAPI application (its token, as the token dependency reads it).
+        ctx: the API context the routes use.
+        prefix: the API's path prefix (`/api/v1`).
+        max_body_bytes: `BodyGuardMiddleware`'s limit for `PUT /target`'s body.
+
+    Attributes:
+        state_target: the request target of `GET /state` answered (no query), as bytes.
+        target_target: that of `PUT /target` (no query: no `wait`).
+        answered: how many requests have been answered here.
+    """
+
+    def __init__(
+        self, app: ASGIApp, ctx: ApiContext, prefix: str, max_body_bytes: int = MAX_BODY_BYTES
+    ) -> None:
+        self.app = app
+        self.ctx = ctx
+        self.state_target = (prefix + "/state").encode("ascii")
+        self.target_target = (prefix + "/target").encode("ascii")
+        self.max_body_bytes = max_body_bytes
+        self.answered = 0
+
+    def _scope(self, headers: list[tuple[bytes, bytes]]) -> Scope:
+        return {"type": "http", "headers": headers, "app": self.app}
+
+    def state(self, headers: list[tuple[bytes, bytes]]) -> bytes | None:
+        """The 200's body for a `GET` of `state_target` with these headers (lower-case
+        names, as uvicorn's scope has them), or None when the app is to answer."""
+        body = state_answer(self.ctx, self._scope(headers))
+        if body is not None:
+            self.answered += 1
+        return body
+
+    def target(self, headers: list[tuple[bytes, bytes]], body: bytes) -> bytes | None:
+        """The 202's body for a `PUT` of `target_target` with these headers and this whole
+        body (the target then sent), or None when the app is to answer (nothing done): also
+        whenever `BodyGuardMiddleware` would not pass the body on as it is (too large, not
+        UTF-8, beyond the JSON limits: its answer is then the app's)."""
+        if len(body) > self.max_body_bytes:
+            return None
+        try:
+            document = parse_json(body.decode("utf-8"))  # the body guard's own check
+        except ValueError:  # UnicodeDecodeError, JsonLimitError, JSONDecodeError
+            return None
+        answer = target_answer(self.ctx, self._scope(headers), document)
+        if answer is not None:
+            self.answered += 1
+        return answer
 
 
 async def _answer(send: Send, status: int, body: bytes) -> None:
@@ -99,23 +237,11 @@ class FastPathMiddleware:
         self.target_path = prefix + "/target"
         self.answered = 0
 
-    @staticmethod
-    async def _authorized(scope: Scope, headers: dict[bytes, bytes]) -> bool:
-        """Whether the routes' token dependency accepts the request (it raises a 401 when
-        not: the route is then to answer)."""
-        if b"authorization" not in headers:
-            return False
-        try:
-            await require_token(Request(scope))
-        except HTTPException:
-            return False
-        return True
-
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] == "http" and not scope.get("root_path"):
             path, method = scope["path"], scope["method"]
             if path == self.state_path and method == "GET":
-                body = await self._state(scope)
+                body = state_answer(self.ctx, scope)
                 if body is not None:
                     self.answered += 1
                     await _answer(send, 200, body)
@@ -124,19 +250,6 @@ class FastPathMiddleware:
                 await self._target(scope, receive, send)
                 return
         await self.app(scope, receive, send)
-
-    async def _state(self, scope: Scope) -> bytes | None:
-        """The state body, or None when the route is to answer."""
-        headers = _headers_once(scope)
-        if headers is None or not await self._authorized(scope, headers):
-            return None
-        entry = self.ctx.status_entry()
-        if entry is None:
-            return None
-        try:
-            return self.ctx.state_json(entry)
-        except ValidationError:
-            return None
 
     async def _target(self, scope: Scope, receive: Receive, send: Send) -> None:
         chunks: list[bytes] = []
@@ -148,38 +261,14 @@ class FastPathMiddleware:
             if not message.get("more_body", False):
                 break
         body = b"".join(chunks)
-        answer = await self._try_target(scope, body)
+        try:
+            document = json.loads(body)
+        except ValueError:  # JSONDecodeError, UnicodeDecodeError too
+            answer = None
+        else:
+            answer = target_answer(self.ctx, scope, document)
         if answer is not None:
             self.answered += 1
             await _answer(send, 202, answer)
             return
         await self.app(scope, replaying(body, receive), send)
-
-    async def _try_target(self, scope: Scope, body: bytes) -> bytes | None:
-        """`put_target`'s 202 body when every check passes (the target then sent), or None
-        when the route is to answer (nothing done)."""
-        headers = _headers_once(scope)
-        if headers is None or headers.get(b"content-type") != _JSON:
-            return None
-        if not await self._authorized(scope, headers):
-            return None
-        raw_cid = headers.get(b"x-client-id")
-        cid = DEFAULT_CLIENT_ID if raw_cid is None else raw_cid.decode("latin-1")
-        if raw_cid is not None:
-            try:
-                _CLIENT_ID.validate_python(cid)
-            except ValidationError:
-                return None
-        try:
-            pose = Pose.model_validate(json.loads(body))
-        except (ValueError, ValidationError):  # JSONDecodeError, UnicodeDecodeError too
-            return None
-        ctx = self.ctx
-        try:
-            status = require_enabled_entry(ctx).parsed
-            ctx.check_lease(cid)
-        except (HTTPException, LeaseHeld):
-            return None
-        target = pose.to_json()
-        ctx.client.send_target(target, cid)
-        return not_waited(target, status).model_dump_json(by_alias=True).encode()
