@@ -122,7 +122,7 @@ def create_app(
     env_path = API_PREFIX + routes_environment.PATH
     if fast_path:  # added first: inside BodyGuardMiddleware, which sees the body before it
         app.add_middleware(FastPathMiddleware, ctx=ctx, prefix=API_PREFIX)
-        app.state.early_state = EarlyState(app, ctx, API_PREFIX, MAX_BODY_BYTES)
+        app.state.early_state = EarlyState(ctx, API_PREFIX, MAX_BODY_BYTES)
     app.add_middleware(
         BodyGuardMiddleware,
         max_bytes=MAX_BODY_BYTES,

@@ -11,8 +11,9 @@ the only side effects (the lease taken, the target sent) follow the last check.
 
 Taken by the fast path (a subset of what the routes accept; the rest is the routes'):
 
-* `GET /api/v1/state`: one `Authorization` header that the routes' own dependency
-  (`require_token`) accepts, a status whose state body validates. The query string is
+* `GET /api/v1/state`: one `Authorization` header that the routes' own token check
+  (`security.authorization_refusal`, all that their dependency `require_token` decides)
+  accepts, a status whose state body validates. The query string is
   ignored, as the route does.
 * `PUT /api/v1/target` without a query string (no `wait`): the same token, one
   `Content-Type: application/json` exactly, at most one `X-Client-Id` (validated by pydantic
@@ -20,8 +21,8 @@ Taken by the fast path (a subset of what the routes accept; the rest is the rout
   reads (what FastAPI reads it with) and `Pose` validates, an enabled controller and the
   lease free or held by the caller.
 
-The checks are the routes' own functions wherever one exists (the token dependency, the
-models, `require_enabled_entry`, `check_lease`), not copies: a copy drifts (one compared the
+The checks are the routes' own functions wherever one exists (the token check, the models,
+`require_enabled_entry`, `check_lease`), not copies: a copy drifts (one compared the
 header's raw bytes and let through a token the route refuses: with non-ASCII characters or
 surrounding whitespace, which the route decodes as Latin-1 and strips).
 The 202 body is `model_dump_json`, which is what FastAPI >= 0.130 renders a response model
@@ -42,19 +43,17 @@ routes' over a real socket.
 from __future__ import annotations
 
 import json
-from collections.abc import Coroutine
 from typing import Annotated
 
 from fastapi import HTTPException
 from pydantic import Field, TypeAdapter, ValidationError
-from starlette.requests import Request
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from cram_teleop.adapters.api.deps import DEFAULT_CLIENT_ID, ApiContext, require_enabled_entry
 from cram_teleop.adapters.api.jsonlimits import parse_json
 from cram_teleop.adapters.api.models import CLIENT_ID_PATTERN, Pose
 from cram_teleop.adapters.api.routes_target import not_waited
-from cram_teleop.adapters.api.security import MAX_BODY_BYTES, replaying, require_token
+from cram_teleop.adapters.api.security import MAX_BODY_BYTES, authorization_refusal, replaying
 from cram_teleop.control.lease import LeaseHeld
 
 _CLIENT_ID = TypeAdapter(Annotated[str, Field(pattern=CLIENT_ID_PATTERN)])
@@ -63,11 +62,11 @@ text (Python's `re` also matches it before a final newline: "ui\\n" would pass).
 _JSON = b"application/json"
 
 
-def _headers_once(scope: Scope) -> dict[bytes, bytes] | None:
+def _headers_once(headers: list[tuple[bytes, bytes]]) -> dict[bytes, bytes] | None:
     """The request's authorization, content-type and x-client-id headers, or None when one
     of them comes more than once (left to the route)."""
     found: dict[bytes, bytes] = {}
-    for name, value in scope["headers"]:
+    for name, value in headers:
         if name in (b"authorization", b"content-type", b"x-client-id"):
             if name in found:
                 return None
@@ -75,40 +74,21 @@ def _headers_once(scope: Scope) -> dict[bytes, bytes] | None:
     return found
 
 
-def _finished(coro: Coroutine):
-    """The result of a coroutine that never suspends, run to its end here (the token
-    dependency: FastAPI's `HTTPBearer.__call__` and `TokenBearer`'s check await nothing),
-    so that a synchronous caller (the protocol's early answer) uses that very function.
-
-    Raises:
-        RuntimeError: the coroutine suspended (it is closed): not a synchronous one.
-        whatever the coroutine raises.
-    """
-    try:
-        coro.send(None)
-    except StopIteration as done:
-        return done.value
-    coro.close()
-    raise RuntimeError(f"{coro!r} suspended: it cannot run synchronously")
-
-
-def _authorized(scope: Scope, headers: dict[bytes, bytes]) -> bool:
-    """Whether the routes' token dependency accepts the request (it raises a 401 when not:
-    the route is then to answer). `scope` needs its "headers" and "app" (the token)."""
-    if b"authorization" not in headers:
+def _authorized(ctx: ApiContext, headers: dict[bytes, bytes]) -> bool:
+    """Whether the routes' token check (`authorization_refusal`, what `require_token`
+    runs) accepts the request's one Authorization header; when not, the route answers."""
+    authorization = headers.get(b"authorization")
+    if authorization is None:
         return False
-    try:
-        _finished(require_token(Request(scope)))
-    except HTTPException:
-        return False
-    return True
+    return authorization_refusal(authorization.decode("latin-1"), ctx.token) is None
 
 
-def state_answer(ctx: ApiContext, scope: Scope) -> bytes | None:
-    """The body of `GET /state`'s 200, or None when the route is to answer (the request's
-    headers repeated or not authorised, no status, a status that does not validate)."""
-    headers = _headers_once(scope)
-    if headers is None or not _authorized(scope, headers):
+def state_answer(ctx: ApiContext, headers: list[tuple[bytes, bytes]]) -> bytes | None:
+    """The body of `GET /state`'s 200 for a request with these headers (lower-case names,
+    as in an ASGI scope), or None when the route is to answer (a header repeated, not
+    authorised, no status, a status that does not validate)."""
+    once = _headers_once(headers)
+    if once is None or not _authorized(ctx, once):
         return None
     entry = ctx.status_entry()
     if entry is None:
@@ -119,16 +99,18 @@ def state_answer(ctx: ApiContext, scope: Scope) -> bytes | None:
         return None
 
 
-def target_answer(ctx: ApiContext, scope: Scope, document: object) -> bytes | None:
-    """`put_target`'s 202 body for a request with this parsed JSON body when every check
-    passes (the target then sent), or None when the route is to answer (nothing done).
-    `scope` needs its "headers" and "app" (the token)."""
-    headers = _headers_once(scope)
-    if headers is None or headers.get(b"content-type") != _JSON:
+def target_answer(
+    ctx: ApiContext, headers: list[tuple[bytes, bytes]], document: object
+) -> bytes | None:
+    """`put_target`'s 202 body for a request with these headers and this parsed JSON body
+    when every check passes (the target then sent), or None when the route is to answer
+    (nothing done)."""
+    once = _headers_once(headers)
+    if once is None or once.get(b"content-type") != _JSON:
         return None
-    if not _authorized(scope, headers):
+    if not _authorized(ctx, once):
         return None
-    raw_cid = headers.get(b"x-client-id")
+    raw_cid = once.get(b"x-client-id")
     cid = DEFAULT_CLIENT_ID if raw_cid is None else raw_cid.decode("latin-1")
     if raw_cid is not None:
         try:
@@ -154,7 +136,6 @@ class EarlyState:
     any ASGI (module doc).
 
     Args:
-        app: the FastAPI application (its token, as the token dependency reads it).
         ctx: the API context the routes use.
         prefix: the API's path prefix (`/api/v1`).
         max_body_bytes: `BodyGuardMiddleware`'s limit for `PUT /target`'s body.
@@ -165,23 +146,17 @@ class EarlyState:
         answered: how many requests have been answered here.
     """
 
-    def __init__(
-        self, app: ASGIApp, ctx: ApiContext, prefix: str, max_body_bytes: int = MAX_BODY_BYTES
-    ) -> None:
-        self.app = app
+    def __init__(self, ctx: ApiContext, prefix: str, max_body_bytes: int = MAX_BODY_BYTES) -> None:
         self.ctx = ctx
         self.state_target = (prefix + "/state").encode("ascii")
         self.target_target = (prefix + "/target").encode("ascii")
         self.max_body_bytes = max_body_bytes
         self.answered = 0
 
-    def _scope(self, headers: list[tuple[bytes, bytes]]) -> Scope:
-        return {"type": "http", "headers": headers, "app": self.app}
-
     def state(self, headers: list[tuple[bytes, bytes]]) -> bytes | None:
         """The 200's body for a `GET` of `state_target` with these headers (lower-case
         names, as uvicorn's scope has them), or None when the app is to answer."""
-        body = state_answer(self.ctx, self._scope(headers))
+        body = state_answer(self.ctx, headers)
         if body is not None:
             self.answered += 1
         return body
@@ -197,7 +172,7 @@ class EarlyState:
             document = parse_json(body.decode("utf-8"))  # the body guard's own check
         except ValueError:  # UnicodeDecodeError, JsonLimitError, JSONDecodeError
             return None
-        answer = target_answer(self.ctx, self._scope(headers), document)
+        answer = target_answer(self.ctx, headers, document)
         if answer is not None:
             self.answered += 1
         return answer
@@ -241,7 +216,7 @@ class FastPathMiddleware:
         if scope["type"] == "http" and not scope.get("root_path"):
             path, method = scope["path"], scope["method"]
             if path == self.state_path and method == "GET":
-                body = state_answer(self.ctx, scope)
+                body = state_answer(self.ctx, scope["headers"])
                 if body is not None:
                     self.answered += 1
                     await _answer(send, 200, body)
@@ -266,7 +241,7 @@ class FastPathMiddleware:
         except ValueError:  # JSONDecodeError, UnicodeDecodeError too
             answer = None
         else:
-            answer = target_answer(self.ctx, scope, document)
+            answer = target_answer(self.ctx, scope["headers"], document)
         if answer is not None:
             self.answered += 1
             await _answer(send, 202, answer)

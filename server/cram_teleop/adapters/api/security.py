@@ -24,6 +24,7 @@ from urllib.parse import urlsplit
 
 from fastapi import HTTPException, Request
 from fastapi.security import HTTPBearer
+from fastapi.security.utils import get_authorization_scheme_param
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from cram_teleop.adapters.api.jsonlimits import JsonLimitError, parse_json
@@ -50,20 +51,40 @@ def _unauthorized(detail: str, error: str | None = None) -> HTTPException:
     return HTTPException(status_code=401, detail=detail, headers={"WWW-Authenticate": challenge})
 
 
+def authorization_refusal(authorization: str | None, expected: str) -> HTTPException | None:
+    """The 401 a request with this `Authorization` header value gets, or None: accepted.
+
+    The one decision of the token check (`require_token` and the fast path call it). The
+    header is read as FastAPI's `HTTPBearer` reads it (`get_authorization_scheme_param`: the
+    scheme up to the first space, in any case; the credentials after it, stripped), then the
+    credentials compared with `expected` in constant time.
+
+    Args:
+        authorization: the header's value (Latin-1 decoded, as Starlette gives it), or None.
+        expected: the token.
+    """
+    scheme, credentials = get_authorization_scheme_param(authorization)
+    if not (authorization and scheme and credentials) or scheme.lower() != "bearer":
+        return _unauthorized("missing bearer token: send 'Authorization: Bearer <token>'")
+    if not token_matches(credentials, expected):
+        return _unauthorized("invalid bearer token", "invalid_token")
+    return None
+
+
 class TokenBearer(HTTPBearer):
     """Dependency: refuse the request (401) unless it carries the right bearer token.
 
-    One dependency that both reads the header (as `HTTPBearer`, which documents the scheme
-    in OpenAPI) and checks it: a request solves one dependency for authentication, not two.
+    One dependency that both documents the scheme in OpenAPI (as `HTTPBearer`) and checks
+    the header (`authorization_refusal`): a request solves one dependency for
+    authentication, not two.
     """
 
     async def __call__(self, request: Request) -> None:  # type: ignore[override]
-        credentials = await super().__call__(request)  # None when absent (auto_error off)
-        expected: str = request.app.state.cram.token
-        if credentials is None:
-            raise _unauthorized("missing bearer token: send 'Authorization: Bearer <token>'")
-        if not token_matches(credentials.credentials, expected):
-            raise _unauthorized("invalid bearer token", "invalid_token")
+        refusal = authorization_refusal(
+            request.headers.get("Authorization"), request.app.state.cram.token
+        )
+        if refusal is not None:
+            raise refusal
 
 
 require_token = TokenBearer(
