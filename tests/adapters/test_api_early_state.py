@@ -385,3 +385,29 @@ def test_only_the_httptools_protocol_of_an_app_with_the_fast_path_answers_early(
     assert uvicorn_config(app, "127.0.0.1", 0, http="h11").http is GuardedH11Protocol
     routes_only = create_app(**kwargs, fast_path=False)
     assert uvicorn_config(routes_only, "127.0.0.1", 0).http.early is None
+
+
+def test_many_pipelined_gets_to_a_client_that_does_not_read_are_all_answered_in_order(servers):
+    """20000 GETs (about 30 MB of answers) in one stream, read only after 1 s: the early
+    answers stop when the write buffer passes its high-water mark (the app answers, with
+    uvicorn's back-pressure), then resume; every answer arrives, whole and in order."""
+    early, _ = servers
+    n = 20000
+    before = early.early_answered()
+    s = socket.create_connection(("127.0.0.1", early.port), timeout=GIVE_UP_S)
+    try:
+        sender = threading.Thread(target=s.sendall, args=(GET_STATE * n,), daemon=True)
+        sender.start()
+        time.sleep(1.0)
+        answers, rest = [], b""
+        for _ in range(n):
+            answer, rest = read_answer(s, rest)
+            answers.append(without_date(answer))
+        sender.join(GIVE_UP_S)
+        assert rest == b""
+    finally:
+        s.close()
+    assert set(answers) == {answers[0]}  # the fixed status: every answer the same
+    assert answers[0].startswith(b"HTTP/1.1 200 OK\r\n")
+    answered = early.early_answered() - before
+    assert 0 < answered < n  # both: the protocol's answers and, once paused, the app's
