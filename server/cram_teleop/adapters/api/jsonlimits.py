@@ -70,9 +70,8 @@ def parse_json(
         raise
     # each array or object opens with a bracket of the text (strings may hold more): with
     # no more brackets than the limit, no nesting can be deeper, and the walk is not needed
-    brackets = raw.count("[") + raw.count("{") if isinstance(raw, str) else None
-    if brackets is None:
-        brackets = raw.count(b"[") + raw.count(b"{")
+    opening = ("[", "{") if isinstance(raw, str) else (b"[", b"{")
+    brackets = raw.count(opening[0]) + raw.count(opening[1])
     if brackets > max_depth and _depth_exceeds(obj, max_depth):
         raise JsonLimitError(f"malformed JSON: nested deeper than {max_depth} levels")
     return obj
