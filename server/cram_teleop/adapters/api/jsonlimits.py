@@ -68,6 +68,10 @@ def parse_json(
                 f"malformed JSON: an integer with more than {digits} digits"
             ) from None
         raise
-    if _depth_exceeds(obj, max_depth):
+    # each array or object opens with a bracket of the text (strings may hold more): with
+    # no more brackets than the limit, no nesting can be deeper, and the walk is not needed
+    opening = ("[", "{") if isinstance(raw, str) else (b"[", b"{")
+    brackets = raw.count(opening[0]) + raw.count(opening[1])
+    if brackets > max_depth and _depth_exceeds(obj, max_depth):
         raise JsonLimitError(f"malformed JSON: nested deeper than {max_depth} levels")
     return obj
