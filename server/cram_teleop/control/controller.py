@@ -47,7 +47,15 @@ from cram_teleop.control.drive_guard import (
 from cram_teleop.control.messages import Command, Event, EventKind, MeasuredState, TickInputs
 from cram_teleop.control.rate import OWN_STALL_PERIODS
 from cram_teleop.control.space import SpaceGuard
-from cram_teleop.control.status import Activity, Condition, Mode, Status, StatusCode, classify
+from cram_teleop.control.status import (
+    Activity,
+    Condition,
+    DeferredMeasures,
+    Mode,
+    Status,
+    StatusCode,
+    classify,
+)
 from cram_teleop.control.tick_motion import (
     MotionPlan,
     compiled_hold,
@@ -158,7 +166,10 @@ class Controller:
         """Advance one period. `now` is the loop's monotonic clock [s].
 
         With `detail=False` the status carries no `measures` (the eigen-decomposition is the
-        costliest part of a tick): the loop asks for them only on ticks it publishes.
+        costliest part of a tick): the loop asks for them only on ticks it publishes or a
+        tick hook sees. With `detail=True` they are computed when first read
+        (`status.DeferredMeasures`): a recorder that writes one status in ten pays for one
+        in ten. Detail changes nothing else (`tests/control/test_status_detail.py`).
         """
         s = self._s
         self._detail = detail
@@ -449,13 +460,15 @@ class Controller:
         """The tick's status; `code` None: classified here; `activity` None: holding
         (stopped or drive lost)."""
         s = self._s
-        m = measures.all_measures(J[self._block_index], self._W) if self._detail else None
-        if harmonic is None:
-            harmonic = (
-                m.harmonic_isotropy
-                if m is not None
-                else measures.harmonic_isotropy(J[self._block_index])
-            )
+        m = None
+        if harmonic is None:  # the reference tick: Δ_H as it always was, with or without detail
+            if self._detail:
+                m = measures.all_measures(J[self._block_index], self._W)
+                harmonic = m.harmonic_isotropy
+            else:
+                harmonic = measures.harmonic_isotropy(J[self._block_index])
+        elif self._detail:  # computed when read: a recorder reads one status in status_every
+            m = DeferredMeasures(J[self._block_index], self._W)
         if activity is None:
             if s.stop_latched:
                 activity = Activity.STOPPED
@@ -469,7 +482,7 @@ class Controller:
         if m is None and code is not s.last_code:
             # the loop publishes every change of code, also on ticks without detail: such a
             # status must carry its measures too (readers take the newest status as a whole)
-            m = measures.all_measures(J[self._block_index], self._W)
+            m = DeferredMeasures(J[self._block_index], self._W)
         s.last_code = code
         return Status.of(
             tick=s.tick,

@@ -387,7 +387,8 @@ class ControlLoop:
             self.controller.replace_environment(now, environment[0])
         tick = self.controller.ticks + 1
         publish = tick % self._status_every == 0
-        detail = publish or bool(self._tick_hooks)  # a hook (the recorder) gets every detail
+        # a hook (the recorder) may read every tick's measures: they are computed when read
+        detail = publish or bool(self._tick_hooks)
         cmd, status = self.controller.tick(now, inputs, detail=detail)
         try:
             self._sink.publish_command(cmd.position, cmd.velocity, command_flags(cmd))

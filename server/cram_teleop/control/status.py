@@ -31,7 +31,7 @@ import numpy as np
 from cram_teleop.core.clearance import Clearance
 from cram_teleop.core.inputs import PoseTarget
 from cram_teleop.core.jsonsafe import json_safe
-from cram_teleop.core.measures import Measures
+from cram_teleop.core.measures import Measures, all_measures
 
 
 class StatusCode(str, Enum):
@@ -333,7 +333,10 @@ class Status:
             unknown = sorted(values.keys() - _STATUS_FIELDS)
             raise TypeError(f"Status.of: missing fields {missing}, unknown {unknown}")
         status = object.__new__(cls)
-        status.__dict__.update(values)  # frozen blocks __setattr__, not the instance dict
+        d = status.__dict__
+        d.update(values)  # frozen blocks __setattr__, not the instance dict
+        if type(values["measures"]) is DeferredMeasures:
+            d["_deferred_measures"] = d.pop("measures")  # `measures` computes it when read
         return status
 
     def to_json(self) -> dict:
@@ -349,6 +352,52 @@ class Status:
 
 
 _STATUS_FIELDS = frozenset(f.name for f in dataclasses.fields(Status))
+
+
+class DeferredMeasures:
+    """The measures of a status, computed when first read: `Status.of` takes one as
+    ``measures`` and the status's `measures` is then ``all_measures(J, W)``, computed on the
+    first read (in whichever thread reads it) and kept.
+
+    The controller asks for the measures on every tick a tick hook (the recorder) or a
+    status sink may read them, but a recorder reads one status in `status_every`: the
+    eigen-decomposition (about 10 µs) is then paid only for the statuses that are read.
+    The value is the one an eager `all_measures(J, W)` gives, bit for bit (the same
+    function of the same arrays); `J` and `W` must never be written afterwards (the
+    controller's are the tick's own arrays).
+
+    Args:
+        J: the Jacobian block (m, n) of the measures.
+        W: the task weight (m, m) for Δ_W, or None.
+    """
+
+    __slots__ = ("J", "W")
+
+    def __init__(self, J: np.ndarray, W: np.ndarray | None) -> None:
+        self.J, self.W = J, W
+
+    def __call__(self) -> Measures:
+        return all_measures(self.J, self.W)
+
+
+class _MeasuresOnRead:
+    """`Status.measures` when `Status.of` got a `DeferredMeasures` (a non-data descriptor:
+    a value in the instance dict, as every other constructor leaves it, is read first)."""
+
+    def __get__(self, status: Status | None, owner: type | None = None) -> Any:
+        if status is None:
+            raise AttributeError("measures")  # a field without a class default
+        d = status.__dict__
+        try:
+            deferred = d["_deferred_measures"]
+        except KeyError:
+            raise AttributeError("measures") from None
+        value = deferred()
+        d["measures"] = value  # two threads reading at once compute the same value
+        return value
+
+
+Status.measures = _MeasuresOnRead()  # type: ignore[assignment]  # after @dataclass: no default
 
 
 def _plain(value: Any) -> Any:
@@ -481,6 +530,7 @@ __all__ = [
     "POSE",
     "Activity",
     "Condition",
+    "DeferredMeasures",
     "Mode",
     "Shape",
     "Status",
