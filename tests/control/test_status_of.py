@@ -1,4 +1,5 @@
-"""`Status.of`, the controller's per-tick constructor, is `Status(**values)` without its cost.
+"""`Status.of`, the controller's per-tick constructor, is `Status(**values)` without its cost
+(and `Command.of` is `Command(...)`; `classify`'s lookup is its computation).
 
 It writes the instance dict directly instead of going through the frozen dataclass's
 `__init__`; these tests hold it to the dataclass's own constructor on real statuses.
@@ -7,10 +8,14 @@ It writes the instance dict directly instead of going through the frozen datacla
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
+import numpy as np
 import pytest
 
-from cram_teleop.control.status import Status
+from cram_teleop.control import status as status_module
+from cram_teleop.control.messages import Command
+from cram_teleop.control.status import Activity, Condition, Status, classify
 from real_statuses import tracking_statuses
 
 FIELD_NAMES = [f.name for f in dataclasses.fields(Status)]
@@ -55,3 +60,26 @@ def test_of_refuses_an_unknown_field_by_name(statuses):
     values = values_of(statuses[-1]) | {"speed": 1.0}
     with pytest.raises(TypeError, match=r"unknown \['speed'\]"):
         Status.of(**values)
+
+
+def test_command_of_is_the_dataclass_constructor():
+    position, velocity = np.array([0.1, -0.2]), np.array([0.0, 1.5])
+    for enabled, stop_latched in ((True, False), (False, True)):
+        built = Command.of(position, velocity, enabled, stop_latched)
+        reference = Command(position, velocity, enabled, stop_latched)
+        assert type(built) is Command and built == reference
+        assert built.position is position and built.velocity is velocity
+        assert (built.enabled, built.stop_latched) == (enabled, stop_latched)
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            built.enabled = not enabled  # type: ignore[misc]
+
+
+def test_classify_looks_up_the_code_it_computes():
+    """`classify` keeps what it computed: the same code as the computation, every time."""
+    for activity in Activity:
+        for r in range(len(Condition) + 1):
+            for conditions in itertools.combinations(Condition, r):
+                want = status_module._classify(activity, conditions)
+                assert classify(activity, conditions) is want
+                assert classify(activity, conditions) is want  # the second, looked up
+                assert classify(activity, list(conditions)) is want  # unhashable: computed

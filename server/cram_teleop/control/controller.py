@@ -73,6 +73,15 @@ from cram_teleop.core.ik import NullSpace, StepPlan, block_index
 from cram_teleop.core.robot import Robot
 from cram_teleop.errors import InvalidInput
 
+
+def _shared(a) -> np.ndarray:
+    """`a` as an array the status may keep: itself when read-only (a drive state decoded
+    from its message), else a copy."""
+    if type(a) is np.ndarray and not a.flags.writeable:
+        return a
+    return np.array(a)
+
+
 INVALID_INPUT_HOLD_S = 0.25  # how long INVALID_INPUT stays the status after a rejection
 DRIVE_SETTLE_S = 0.3  # a first connection enables after this long of steady state messages
 DRIVE_DELETE_GRACE_S = 0.02
@@ -388,7 +397,7 @@ class Controller:
             s.mode, code = Mode.DRIVE_FAULT, StatusCode.DRIVE_FAULT
         T, J, harmonic, wxyz = self._held(self._motion_plan, s.q)
         zero = np.zeros_like(s.q)
-        cmd = Command(s.q.copy(), zero, enabled=False, stop_latched=s.stop_latched)
+        cmd = Command.of(s.q.copy(), zero, False, s.stop_latched)
         status = self._status(
             now, code, T, J, wxyz, 0.0, math.nan, math.nan, saturated=False, harmonic=harmonic
         )
@@ -422,7 +431,7 @@ class Controller:
         s.q = q_next
         s.dq_prev = dq
         activity = track_activity(s, cfg, now, err_p, err_r, dq_abs_max)
-        cmd = Command(q_next, dq / dt, enabled=True, stop_latched=False)
+        cmd = Command.of(q_next, dq / dt, True, False)
         status = self._status(
             now,
             None,
@@ -491,8 +500,8 @@ class Controller:
             mode=s.mode,
             source=s.source,
             q_command=s.q if not s.q.flags.writeable else s.q.copy(),
-            q_measured=None if s.measured is None else np.asarray(s.measured.position).copy(),
-            ee_position=T[:3, 3].copy(),
+            q_measured=None if s.measured is None else _shared(s.measured.position),
+            ee_position=T[:3, 3],  # a view: T is the tick's own, never written after it
             ee_wxyz=wxyz,
             target=s.target,
             measures=m,

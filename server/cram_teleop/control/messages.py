@@ -73,5 +73,15 @@ class Command:
     enabled: bool
     stop_latched: bool
 
+    @classmethod
+    def of(cls, position: np.ndarray, velocity: np.ndarray, enabled: bool, stop_latched: bool):
+        """`Command(position, velocity, enabled, stop_latched)` without the frozen
+        dataclass's per-field `object.__setattr__` (the controller makes one every tick)."""
+        cmd = object.__new__(cls)
+        cmd.__dict__.update(
+            position=position, velocity=velocity, enabled=enabled, stop_latched=stop_latched
+        )
+        return cmd
+
 
 __all__ = ["Command", "Event", "EventKind", "MeasuredState", "TickInputs"]

@@ -94,11 +94,31 @@ class Mode(str, Enum):
     DRIVE_FAULT = "DRIVE_FAULT"  # bad drive states latched a hold
 
 
+_CODES: dict[tuple[Activity, tuple[Condition, ...]], StatusCode] = {}
+_CODES_LIMIT = 1024  # 8 activities x the ordered condition tuples a controller makes: 512
+
+
 def classify(activity: Activity, conditions: tuple[Condition, ...]) -> StatusCode:
     """The single most important code: a refusal first; then a finished move (reached or
     given up), which no advisory condition hides; then the braking after an expired jog;
     then the advisory conditions while something drives the arm; then the activity. A
-    collision stop ranks right after a refusal: the arm did not do what it was asked."""
+    collision stop ranks right after a refusal: the arm did not do what it was asked.
+
+    A pure function of its arguments, looked up once computed (`_classify` computes it):
+    the controller asks it every tick, almost always the same question."""
+    try:
+        return _CODES[activity, conditions]
+    except KeyError:
+        code = _classify(activity, conditions)
+        if len(_CODES) < _CODES_LIMIT:
+            _CODES[activity, conditions] = code
+        return code
+    except TypeError:  # unhashable conditions (a list)
+        return _classify(activity, conditions)
+
+
+def _classify(activity: Activity, conditions: tuple[Condition, ...]) -> StatusCode:
+    """`classify`, computed."""
     if Condition.INVALID_INPUT in conditions:
         return StatusCode.INVALID_INPUT
     if Condition.COLLISION_STOP in conditions:
