@@ -148,6 +148,9 @@ and on every tick whose code, activity, mode or flags differ from the tick befor
 recomputes every tick's status from `/cram/tick`, so the file keeps only what a plot needs."""
 ENCODINGS = ("protobuf", "json")
 DEFAULT_FLUSH_INTERVAL_S = 0.25
+IDLE_WAIT_S = 0.02
+"""The writer's sleep when the queue is empty [s]: it then writes the ticks queued meanwhile
+(10 at 500 Hz) in one go, instead of waking for every tick (500 wake-ups a second at 2 ms)."""
 DEFAULT_CHUNK_BYTES = 256 * 1024
 MIB = 1024 * 1024
 DEFAULT_MAX_FILE_BYTES = 100 * MIB
@@ -581,7 +584,7 @@ class SessionRecorder:
                 if time.monotonic() >= next_flush and self.flushed_ticks != self.written_ticks:
                     self._write_stats()
                     next_flush = time.monotonic() + self._flush_interval
-                time.sleep(0.002)
+                time.sleep(IDLE_WAIT_S)
                 continue
             try:
                 self._write_item(item)

@@ -104,6 +104,20 @@ class Held(NamedTuple):
     wxyz: np.ndarray  # (4,)
 
 
+class _Rest(NamedTuple):
+    """A HOLD tick's motion that was a fixed point: q_next has q's bits and dq dq_prev's, so
+    the next tick, from (q_next, dq), computes this same motion again (`compiled_motion`)."""
+
+    mp: MotionPlan
+    stalled: bool
+    polish: bool
+    motion: Motion
+
+
+def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    return a.tobytes() == b.tobytes()
+
+
 def _space_step(mp: MotionPlan, s: TickState, space: SpaceGuard, q_next, dq, lo, hi, J):
     cfg = mp.config
     ctx = (mp.robot, mp.limits, s.q, q_next, dq, cfg.dt, (lo, hi), J, mp.speeds)
@@ -121,8 +135,30 @@ def _at_limit(q_next: np.ndarray, limits: JointLimits) -> bool:
 
 def compiled_motion(mp: MotionPlan, s: TickState, space: SpaceGuard | None) -> Motion:
     """The tick's motion in two compiled calls (`core._tick`), with the space guard's
-    clearance null space and step between and after them."""
-    q, dq_prev, dt = s.q, s.dq_prev, mp.dt
+    clearance null space and step between and after them.
+
+    At rest it computes nothing: a HOLD tick without an environment is a function of q,
+    dq_prev, the plan and the stalled and polish flags alone; when one gave q_next with q's
+    bits and dq with dq_prev's (the arm at rest), its motion is kept (`TickState.rest`,
+    its arrays read-only) and returned while the next ticks start from those very arrays
+    (the same objects: nothing wrote them) with the same plan and flags, which is what
+    computing it again would give, bit for bit (`tests/control/test_tick_rest.py`).
+    """
+    rest = s.rest
+    if (
+        rest is not None
+        and space is None
+        and s.mode is Mode.HOLD
+        and rest.mp is mp
+        and s.q is rest.motion.q_next
+        and s.dq_prev is rest.motion.dq
+        and s.stalled == rest.stalled
+        and s.polish == rest.polish
+    ):
+        s.damper_limited = s.collision_stop = False
+        return rest.motion
+    s.rest = None
+    q, dq_prev, dt, polish_in = s.q, s.dq_prev, mp.dt, s.polish
     n = q.shape[0]
     lim = mp.limits.packed
     T, J = np.empty((4, 4)), np.empty((6, n))
@@ -184,7 +220,18 @@ def compiled_motion(mp: MotionPlan, s: TickState, space: SpaceGuard | None) -> M
             q_next, dq_out = q_space, dq_space
             at_limit = _at_limit(q_next, mp.limits)
             dq_abs_max = float(np.max(np.abs(dq_out)))
-    return Motion(T, J, q_next, dq_out, lam, err_p, err_r, harmonic, at_limit, wxyz, dq_abs_max)
+    out = Motion(T, J, q_next, dq_out, lam, err_p, err_r, harmonic, at_limit, wxyz, dq_abs_max)
+    if (
+        motion == _tick.MOTION_HOLD
+        and space is None
+        and s.polish == polish_in  # the flag it returned is the one it was given
+        and _same_bits(q_next, q)
+        and _same_bits(dq_out, dq_prev)
+    ):
+        for a in (T, J, q_next, dq_out, wxyz):
+            a.setflags(write=False)  # shared by the ticks at rest and their statuses
+        s.rest = _Rest(mp, s.stalled, s.polish, out)
+    return out
 
 
 def compiled_hold(mp: MotionPlan, q: np.ndarray) -> Held:

@@ -59,6 +59,9 @@ class TickState:
     collision_stop: bool = False  # this tick: the guard held the configuration
     damper_at: float = -math.inf  # when the damper last limited a step
     blocked: bool = False  # the target was given up while the damper held the arm back
+    # the compiled tick's motion at rest, kept while the next tick would compute it again
+    # (`tick_motion.compiled_motion`); any object, read only there
+    rest: object | None = None
 
 
 STALL_PROGRESS = 0.02
