@@ -9,7 +9,10 @@ around the controller's methods, of `Controller.tick`, its motion (`_move`) and 
 wrappers' own cost (two timer calls each) is in the outer figures. Prints median, mean and
 p99 [µs] and the share of one core each would take at 500 Hz (mean x 500 / s).
 
-    PYTHONPATH=server python bench/bench_rest_split.py [--ticks 5000]
+`--stopped` holds the arm with the stop latched instead (the held path, as after a drive
+loss: the kinematics at the drive's position, no motion).
+
+    PYTHONPATH=server python bench/bench_rest_split.py [--ticks 5000] [--stopped]
 """
 
 from __future__ import annotations
@@ -45,10 +48,10 @@ def _timed(obj, name: str, out: list[int]) -> None:
     setattr(obj, name, wrapper)
 
 
-def main(ticks: int) -> None:
+def main(ticks: int, stopped: bool = False) -> None:
     robot = load_robot()
     config = ControllerConfig.from_robot(robot)
-    ctrl = Controller(robot, config, HOME)
+    ctrl = Controller(robot, config, HOME, stopped=stopped)
     clock = {"t": 0.0}
     loop = ControlLoop(ctrl, _Sink(), clock=lambda: clock["t"])
     loop.submit_measured(HOME, 0)
@@ -57,10 +60,11 @@ def main(ticks: int) -> None:
         clock["t"] = k * config.dt
         cmd, _ = loop.step_once()
         loop.submit_measured(cmd.position, k)
-    if not cmd.enabled:
-        raise SystemExit("the controller did not enable")
-    parts: dict[str, list[int]] = {n: [] for n in ("step_once", "tick", "_move", "_status")}
-    for name in ("tick", "_move", "_status"):
+    if cmd.enabled == stopped:
+        raise SystemExit("the controller did not enable" if not stopped else "not stopped")
+    motion = "_hold" if stopped else "_move"
+    parts: dict[str, list[int]] = {n: [] for n in ("step_once", "tick", motion, "_status")}
+    for name in ("tick", motion, "_status"):
         _timed(ctrl, name, parts[name])
     parts["submit_measured"] = []
     now = time.thread_time_ns
@@ -75,14 +79,14 @@ def main(ticks: int) -> None:
         parts["submit_measured"].append(t2 - t1)
     print(
         f"# {os.cpu_count()} CPUs, load average at the start {os.getloadavg()[0]:.1f}; "
-        f"{ticks} ticks at rest, enabled; CPU per call [µs]"
+        f"{ticks} ticks at rest, {'stopped' if stopped else 'enabled'}; CPU per call [µs]"
     )
     print(f"{'part':36} {'median':>7} {'mean':>7} {'p99':>7} {'% core at 500 Hz':>17}")
     rate = config.rate_hz
     for name, label in (
         ("step_once", "ControlLoop.step_once"),
         ("tick", "  Controller.tick"),
-        ("_move", "    its motion and status (_move)"),
+        (motion, f"    its motion and status ({motion})"),
         ("_status", "      of which the status (_status)"),
         ("submit_measured", "ControlLoop.submit_measured"),
     ):
@@ -96,4 +100,6 @@ def main(ticks: int) -> None:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ticks", type=int, default=5000)
-    main(parser.parse_args().ticks)
+    parser.add_argument("--stopped", action="store_true", help="the stop latched: held")
+    a = parser.parse_args()
+    main(a.ticks, a.stopped)

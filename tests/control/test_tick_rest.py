@@ -1,10 +1,12 @@
-"""The compiled tick at rest reuses its motion (`TickState.rest`), and that changes nothing.
+"""The compiled tick at rest reuses its motion (`TickState.rest`) and a held arm its
+kinematics (`Controller._held_kinematics`), and that changes nothing.
 
 A HOLD tick without an environment whose q_next has q's bits and dq dq_prev's is a fixed
 point: the next tick starts from the same arrays and would compute the same motion. The
 controller keeps it; these tests run one controller that does against one whose kept motion
 is cleared before every tick (so it computes every motion), through rest, a joint jog and its
-braking, a target, a configuration change, a stop and an enable, and hold them to the same
+braking, a target, a configuration change, a stop and an enable, a drive loss (held), and
+hold them to the same
 commands and statuses bit for bit; and check that the ticks at rest do skip the kernels.
 """
 
@@ -34,7 +36,8 @@ from cram_teleop.core.transforms import matrix_to_wxyz
 ROBOT = load_robot()
 HOME = np.array(cram_configurations().q("research_home"))
 FIELDS = [f.name for f in dataclasses.fields(Status)]
-TICKS = 1400
+TICKS = 1600
+DRIVE_GONE = (1300, 1400)  # ticks without drive states (then held until an enable)
 
 
 def pose_of(q):
@@ -66,7 +69,9 @@ def run(keep_rest: bool):
         t = k * config.dt
         inputs = TickInputs(measured=MeasuredState(q.copy(), k, t), **inputs_at(k, t))
         if not keep_rest:
-            ctrl._s.rest = None
+            ctrl._s.rest = ctrl._held_kept = None
+        if DRIVE_GONE[0] <= k < DRIVE_GONE[1]:
+            inputs.measured = None  # the drive is silent: DRIVE_LOST, held until enabled
         cmd, status = ctrl.tick(t, inputs, detail=True)
         if cmd.enabled:
             q = cmd.position.copy()
@@ -94,7 +99,7 @@ def _same(a, b) -> bool:
 def test_keeping_the_motion_at_rest_changes_no_command_or_status(runs):
     kept, computed = runs
     modes = {s.mode for _, s in kept}
-    assert {Mode.HOLD, Mode.JOINT_JOG, Mode.TARGET, Mode.STOPPED} <= modes
+    assert {Mode.HOLD, Mode.JOINT_JOG, Mode.TARGET, Mode.STOPPED, Mode.DRIVE_LOST} <= modes
     for (c1, s1), (c2, s2) in zip(kept, computed, strict=True):
         for name in ("position", "velocity", "enabled", "stop_latched"):
             assert _same(getattr(c1, name), getattr(c2, name)), (s1.tick, name)
@@ -129,3 +134,25 @@ def test_the_ticks_at_rest_skip_the_kernels(monkeypatch):
     assert calls["n"] - before <= 2
     ctrl.tick(t + config.dt, TickInputs(target=(pose_of(HOME + 0.03), t, "test")))
     assert calls["n"] - before <= 3  # a target computes again
+
+
+def test_a_held_arm_at_rest_computes_its_kinematics_once(monkeypatch):
+    calls = {"n": 0}
+    hold = tick_motion._tick.hold_kinematics
+
+    def counted(*args):
+        calls["n"] += 1
+        return hold(*args)
+
+    monkeypatch.setattr(tick_motion._tick, "hold_kinematics", counted)
+    config = ControllerConfig.from_robot(ROBOT)
+    ctrl = Controller(ROBOT, config, HOME, stopped=True)  # held until an enable
+    for k in range(1, 201):  # the same drive state's bits every tick
+        t = k * config.dt
+        cmd, status = ctrl.tick(t, TickInputs(measured=MeasuredState(HOME.copy(), k, t)))
+        assert not cmd.enabled and status.mode is Mode.STOPPED
+    assert calls["n"] == 1
+    q = HOME.copy()
+    q[3] += 1e-3  # another state: computed again
+    ctrl.tick(201 * config.dt, TickInputs(measured=MeasuredState(q, 201, 201 * config.dt)))
+    assert calls["n"] == 2

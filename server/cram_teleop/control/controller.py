@@ -57,6 +57,7 @@ from cram_teleop.control.status import (
     classify,
 )
 from cram_teleop.control.tick_motion import (
+    Held,
     MotionPlan,
     compiled_hold,
     compiled_motion,
@@ -131,6 +132,7 @@ class Controller:
         self.robot = robot.copy()
         self._motion = compiled_motion if compiled else reference_motion
         self._held = compiled_hold if compiled else reference_hold
+        self._held_kept: tuple | None = None  # (plan, q's bytes, Held): `_held_kinematics`
         self._faults_key: tuple | None = None  # (boundary, own) counts of `_faults`
         self._faults: dict[str, int] = {}
         self._detail = True
@@ -395,13 +397,31 @@ class Controller:
             s.mode, code = Mode.DRIVE_LOST, StatusCode.DRIVE_LOST
         else:
             s.mode, code = Mode.DRIVE_FAULT, StatusCode.DRIVE_FAULT
-        T, J, harmonic, wxyz = self._held(self._motion_plan, s.q)
+        T, J, harmonic, wxyz = self._held_kinematics(s.q)
         zero = np.zeros_like(s.q)
         cmd = Command.of(s.q.copy(), zero, False, s.stop_latched)
         status = self._status(
             now, code, T, J, wxyz, 0.0, math.nan, math.nan, saturated=False, harmonic=harmonic
         )
         return cmd, status
+
+    def _held_kinematics(self, q: np.ndarray) -> Held:
+        """The held arm's kinematics at q; the compiled tick keeps the last (its arrays
+        read-only) and returns it again for a q of the same bits under the same plan: a
+        function of q and the plan alone, while the arm holds at rest on a drive that
+        reports the same position (`tests/control/test_tick_rest.py`)."""
+        mp = self._motion_plan
+        if self._held is not compiled_hold:
+            return self._held(mp, q)
+        key = q.tobytes()
+        kept = self._held_kept
+        if kept is not None and kept[0] is mp and kept[1] == key:
+            return kept[2]
+        held = compiled_hold(mp, q)
+        for a in (held.T, held.J, held.wxyz):
+            a.setflags(write=False)  # shared by the held ticks' statuses
+        self._held_kept = (mp, key, held)
+        return held
 
     def _move(self, now: float) -> tuple[Command, Status]:
         s = self._s
