@@ -47,8 +47,17 @@ from cram_teleop.control.drive_guard import (
 from cram_teleop.control.messages import Command, Event, EventKind, MeasuredState, TickInputs
 from cram_teleop.control.rate import OWN_STALL_PERIODS
 from cram_teleop.control.space import SpaceGuard
-from cram_teleop.control.status import Activity, Condition, Mode, Status, StatusCode, classify
+from cram_teleop.control.status import (
+    Activity,
+    Condition,
+    DeferredMeasures,
+    Mode,
+    Status,
+    StatusCode,
+    classify,
+)
 from cram_teleop.control.tick_motion import (
+    Held,
     MotionPlan,
     compiled_hold,
     compiled_motion,
@@ -64,6 +73,15 @@ from cram_teleop.core.environment import Environment
 from cram_teleop.core.ik import NullSpace, StepPlan, block_index
 from cram_teleop.core.robot import Robot
 from cram_teleop.errors import InvalidInput
+
+
+def _shared(a) -> np.ndarray:
+    """`a` as an array the status may keep: itself when read-only (a drive state decoded
+    from its message), else a copy."""
+    if type(a) is np.ndarray and not a.flags.writeable:
+        return a
+    return np.array(a)
+
 
 INVALID_INPUT_HOLD_S = 0.25  # how long INVALID_INPUT stays the status after a rejection
 DRIVE_SETTLE_S = 0.3  # a first connection enables after this long of steady state messages
@@ -114,6 +132,7 @@ class Controller:
         self.robot = robot.copy()
         self._motion = compiled_motion if compiled else reference_motion
         self._held = compiled_hold if compiled else reference_hold
+        self._held_kept: tuple | None = None  # (plan, q's bytes, Held): `_held_kinematics`
         self._faults_key: tuple | None = None  # (boundary, own) counts of `_faults`
         self._faults: dict[str, int] = {}
         self._detail = True
@@ -158,7 +177,10 @@ class Controller:
         """Advance one period. `now` is the loop's monotonic clock [s].
 
         With `detail=False` the status carries no `measures` (the eigen-decomposition is the
-        costliest part of a tick): the loop asks for them only on ticks it publishes.
+        costliest part of a tick): the loop asks for them only on ticks it publishes or a
+        tick hook sees. With `detail=True` they are computed when first read
+        (`status.DeferredMeasures`): a recorder that writes one status in ten pays for one
+        in ten. Detail changes nothing else (`tests/control/test_status_detail.py`).
         """
         s = self._s
         self._detail = detail
@@ -375,13 +397,31 @@ class Controller:
             s.mode, code = Mode.DRIVE_LOST, StatusCode.DRIVE_LOST
         else:
             s.mode, code = Mode.DRIVE_FAULT, StatusCode.DRIVE_FAULT
-        T, J, harmonic, wxyz = self._held(self._motion_plan, s.q)
+        T, J, harmonic, wxyz = self._held_kinematics(s.q)
         zero = np.zeros_like(s.q)
-        cmd = Command(s.q.copy(), zero, enabled=False, stop_latched=s.stop_latched)
+        cmd = Command.of(s.q.copy(), zero, False, s.stop_latched)
         status = self._status(
             now, code, T, J, wxyz, 0.0, math.nan, math.nan, saturated=False, harmonic=harmonic
         )
         return cmd, status
+
+    def _held_kinematics(self, q: np.ndarray) -> Held:
+        """The held arm's kinematics at q; the compiled tick keeps the last (its arrays
+        read-only) and returns it again for a q of the same bits under the same plan: a
+        function of q and the plan alone, while the arm holds at rest on a drive that
+        reports the same position (`tests/control/test_tick_rest.py`)."""
+        mp = self._motion_plan
+        if self._held is not compiled_hold:
+            return self._held(mp, q)
+        key = q.tobytes()
+        kept = self._held_kept
+        if kept is not None and kept[0] is mp and kept[1] == key:
+            return kept[2]
+        held = compiled_hold(mp, q)
+        for a in (held.T, held.J, held.wxyz):
+            a.setflags(write=False)  # shared by the held ticks' statuses
+        self._held_kept = (mp, key, held)
+        return held
 
     def _move(self, now: float) -> tuple[Command, Status]:
         s = self._s
@@ -411,7 +451,7 @@ class Controller:
         s.q = q_next
         s.dq_prev = dq
         activity = track_activity(s, cfg, now, err_p, err_r, dq_abs_max)
-        cmd = Command(q_next, dq / dt, enabled=True, stop_latched=False)
+        cmd = Command.of(q_next, dq / dt, True, False)
         status = self._status(
             now,
             None,
@@ -449,13 +489,15 @@ class Controller:
         """The tick's status; `code` None: classified here; `activity` None: holding
         (stopped or drive lost)."""
         s = self._s
-        m = measures.all_measures(J[self._block_index], self._W) if self._detail else None
-        if harmonic is None:
-            harmonic = (
-                m.harmonic_isotropy
-                if m is not None
-                else measures.harmonic_isotropy(J[self._block_index])
-            )
+        m = None
+        if harmonic is None:  # the reference tick: Δ_H as it always was, with or without detail
+            if self._detail:
+                m = measures.all_measures(J[self._block_index], self._W)
+                harmonic = m.harmonic_isotropy
+            else:
+                harmonic = measures.harmonic_isotropy(J[self._block_index])
+        elif self._detail:  # computed when read: a recorder reads one status in status_every
+            m = DeferredMeasures(J[self._block_index], self._W)
         if activity is None:
             if s.stop_latched:
                 activity = Activity.STOPPED
@@ -470,7 +512,7 @@ class Controller:
         if m is None and published:
             # the loop publishes every change of code, also on ticks without detail: such a
             # status must carry its measures too (readers take the newest status as a whole)
-            m = measures.all_measures(J[self._block_index], self._W)
+            m = DeferredMeasures(J[self._block_index], self._W)
         s.last_code = code
         # the exact clearance as the measures: on the ticks the loop may publish (the guard
         # computes it then when its step did not need it, `control.space`)
@@ -482,8 +524,8 @@ class Controller:
             mode=s.mode,
             source=s.source,
             q_command=s.q if not s.q.flags.writeable else s.q.copy(),
-            q_measured=None if s.measured is None else np.asarray(s.measured.position).copy(),
-            ee_position=T[:3, 3].copy(),
+            q_measured=None if s.measured is None else _shared(s.measured.position),
+            ee_position=T[:3, 3],  # a view: T is the tick's own, never written after it
             ee_wxyz=wxyz,
             target=s.target,
             measures=m,
