@@ -111,8 +111,8 @@ def main(ticks: int = 4000, repeats: int = 3) -> None:
         counts["met"] += out
         return out
 
-    def recorded_project(dq, rows, lo, hi, scale, task=None):
-        out = project(dq, rows, lo, hi, scale, task)
+    def recorded_project(dq, rows, lo, hi, scale, task=None, **kwargs):
+        out = project(dq, rows, lo, hi, scale, task, **kwargs)
         if out.limited or not out.feasible:
             problems.append((dq.copy(), rows, lo.copy(), hi.copy(), scale.copy(), task))
         return out

@@ -255,13 +255,14 @@ class SpaceGuard:
         """The nearest step to `dq` meeting the rows (problem (2) of `core.damper`), within
         the speed limits; zeros when none does; None when `dq` meets them already."""
         if rows.G.shape[0] == 0 or satisfied(rows, dq):
-            return None  # `project_step`'s own first test, before its metric is built
+            return None  # `project_step`'s own first test (not repeated: `unmet`), before its
+            # metric is built
         scale = limits.v_max * dt
         v_lim, w_lim = speeds[0] * dt, speeds[1] * dt
         task = TASK_WEIGHT * np.vstack([J[:3] / v_lim, J[3:] / w_lim])
-        p = project_step(dq, rows, *box, scale, task)
+        p = project_step(dq, rows, *box, scale, task, unmet=True)
         if not p.feasible:  # the acceleration rows forbid it: keep position and velocity
-            p = project_step(dq, rows, *step_bounds(q, limits, dt), scale, task)
+            p = project_step(dq, rows, *step_bounds(q, limits, dt), scale, task, unmet=True)
         if p.limited:
             return _within_speed(robot, q, J, p, dt, speeds)
         if not p.feasible:

@@ -445,9 +445,9 @@ class CollisionChecker:
             self._jacobians_at = self._placed_at
         if not ks:
             return np.zeros((0, self._model.nv))
-        geo = np.array(
-            [(r.getNearestPoint1(), r.getNearestPoint2(), r.normal) for r in results], dtype=float
-        )  # (m, 3, 3): p_a, p_b, n
+        geo = np.empty((len(results), 3, 3))  # p_a, p_b, n (filled: no nested list)
+        for i, r in enumerate(results):
+            geo[i, 0], geo[i, 1], geo[i, 2] = r.getNearestPoint1(), r.getNearestPoint2(), r.normal
         out = np.empty((len(ks), self._model.nv))
         _pair_gradients(geo, self._data.J, self._support, self._pa, self._pb, np.array(ks), out)
         return out

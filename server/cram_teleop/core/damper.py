@@ -177,6 +177,8 @@ def project_step(
     hi: np.ndarray,
     scale: np.ndarray,
     task: np.ndarray | None = None,
+    *,
+    unmet: bool = False,
 ) -> Projection:
     """The step nearest to `dq` that satisfies the damper rows and the box, problem (2).
 
@@ -187,12 +189,14 @@ def project_step(
         hi: upper bound of the step (n,), >= lo.
         scale: S, each joint's unit of change (n,) > 0 (its velocity limit x dt).
         task: A (k, n), the task term of the metric, or None.
+        unmet: the caller has shown that `dq` does not satisfy (1) (`satisfied` False,
+            with at least one row): that test is not repeated.
 
     Returns:
         `dq` itself when it already satisfies (1) (wherever it lies in the box); else the
         solution of (2), or `feasible` False when (2) has none.
     """
-    if rows.G.shape[0] == 0 or satisfied(rows, dq):
+    if not unmet and (rows.G.shape[0] == 0 or satisfied(rows, dq)):
         return Projection(dq, False, True)
     # (2) in w = L' x, H = L L', solved in one compiled call (`core._active_set`)
     out = np.empty(dq.shape[0])
