@@ -25,8 +25,10 @@ change that keeps the commands keeps all three digests.
 BLAS and OpenMP are pinned to one thread before numpy is imported, as in the control loop.
 
     python bench/bench_space_tick.py [--ticks 20000] [--block 250] [--wall-mm 30]
-                                     [--profile b|c]
+                                     [--profile b|c] [--capsule-peer]
 
+`--capsule-peer` adds (c'), scenario (c) with the broad phase bounding the cylinders by
+their capsules only (as before their own support bound), interleaved with the others.
 `--profile b` (or c) also runs cProfile around that scenario's ticks alone (not the setup,
 not the analysis after the run) and prints its functions by their own time, then by their
 cumulative time (cProfile's overhead inflates every figure of that scenario: read the shares).
@@ -160,8 +162,23 @@ def target_cycle(T_base_tip: np.ndarray) -> list:
     return [parse_pose(p0 + d, wxyz) for d in offsets]
 
 
+def capsules_only(checker: collision.CollisionChecker) -> collision.CollisionChecker:
+    """The checker with its cylinders bounded by their capsules alone in the broad phase
+    (as before the cylinders' own support bound): the peer of `--capsule-peer`."""
+    args = list(checker._kernel_args)
+    flags = np.zeros_like(args[-2])  # `seg_cylinder`, before the margin
+    flags.setflags(write=False)
+    args[-2] = flags
+    checker._kernel_args = tuple(args)
+    return checker
+
+
 def main(
-    ticks: int = 20000, block: int = 250, wall_mm: float = 30.0, profile: str | None = None
+    ticks: int = 20000,
+    block: int = 250,
+    wall_mm: float = 30.0,
+    profile: str | None = None,
+    capsule_peer: bool = False,
 ) -> None:
     robot = load_robot()
     config = ControllerConfig.from_robot(robot)
@@ -181,6 +198,14 @@ def main(
             robot, config, START_Q, collision.CollisionChecker(robot, walled), targets
         ),
     }
+    if capsule_peer:
+        rigs["(c') as (c), cylinders bounded by their capsules only"] = Rig(
+            robot,
+            config,
+            START_Q,
+            capsules_only(collision.CollisionChecker(robot, walled)),
+            targets,
+        )
     order = list(rigs)
     profiled = None
     if profile is not None:
@@ -227,9 +252,9 @@ def main(
         )
     # the least obstacle distance of each scenario's commands: (a)'s and (b)'s in the bay,
     # (c)'s with its wall
-    probes = [collision.CollisionChecker(robot, e) for e in (bay, bay, walled)]
+    probes = [collision.CollisionChecker(robot, e) for e in (bay, bay, walled, walled)]
     obstacle_names = {o.name for o in walled.obstacles}
-    for (name, rig), probe in zip(rigs.items(), probes, strict=True):
+    for (name, rig), probe in zip(rigs.items(), probes[: len(rigs)], strict=True):
         near = min(
             (d for q in rig.sampled_q for d in probe.distances(q) if d.other in obstacle_names),
             key=lambda d: d.distance_m,
@@ -255,4 +280,9 @@ if __name__ == "__main__":
     parser.add_argument("--block", type=int, default=250)
     parser.add_argument("--wall-mm", type=float, default=30.0)
     parser.add_argument("--profile", choices=("b", "c"), default=None)
+    parser.add_argument(
+        "--capsule-peer",
+        action="store_true",
+        help="also run (c) with its cylinders bounded by their capsules only (the peer)",
+    )
     main(**vars(parser.parse_args()))

@@ -4,6 +4,7 @@ free configurations, near the bay's walls and in collision."""
 
 from __future__ import annotations
 
+import coal
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -210,3 +211,113 @@ def test_a_certified_configuration_has_every_pair_at_least_the_threshold():
                 certified += 1
                 assert every.min() >= d
     assert certified > 100
+
+
+def test_compiled_entries_are_the_kernels_machine_code():
+    """The checker calls the broad phase and the reach test through their compiled entries
+    (`collision.compiled_entry`, no type matching); over random configurations and steps
+    they return what the kernels' dispatchers return, bit for bit, and fill the same
+    arrays; a joint vector of another dimension is refused before the call."""
+    from cram_teleop.core import _broad_phase, _reach
+
+    robot = load_robot()
+    env = collision.load_environment(
+        collision.default_environments_dir() / "wing_bay.urdf", allow_meshes=False
+    )
+    checker = collision.CollisionChecker(robot, env)
+    rng = np.random.default_rng(7)
+    lo, hi = robot.limits.q_min, robot.limits.q_max
+    n = checker.n_pairs
+    for q in rng.uniform(lo, hi, size=(40, lo.shape[0])):
+        outs = []
+        for kernel in (collision._lower_bounds, _broad_phase.lower_bounds):
+            lower, tight, cand = np.empty(n), np.empty(n), np.zeros(n, dtype=np.int64)
+            r = kernel(q, *checker._kernel_args, 0.05, lower, tight, cand)
+            outs.append((r, lower, tight, cand[: r[0]]))
+        (ra, la, ta, ca), (rb, lb, tb, cb) = outs
+        assert ra == rb
+        assert la.tobytes() == lb.tobytes() and ta.tobytes() == tb.tobytes()
+        assert np.array_equal(ca, cb)
+        dq = rng.normal(scale=1e-3, size=q.shape)
+        checker._update(q)
+        got = []
+        for kernel in (collision._pair_reach_met, _reach.pair_reach_met):
+            missing = np.zeros_like(checker._missing)
+            args = (checker._candidates, checker._n_candidates, checker._tight)
+            more = (checker._exact_m, checker._lever, checker._pa, checker._pb, dq, 0.05)
+            r = kernel(*args, *more, 1e-6, -0.0002, 0.045, 0.005, 1.0 + 1e-9, missing)
+            got.append((r, missing.tobytes()))
+        assert got[0] == got[1]
+    with pytest.raises(ValueError):
+        checker.least_bound(np.zeros((2, lo.shape[0])))
+
+
+def _sampled_cylinder_box_gap(cyl, M_cyl, box, M_box, n_angles: int) -> float:
+    """The gap between a box and the box about a cylinder's rim points, in the box's frame,
+    from `n_angles` points on each rim circle (the extremes of a cylinder along any
+    direction lie on its rims): an independent, slightly smaller estimate of the cylinder's
+    support-function bound. With `n_angles` 0: the box about its axis's two ends."""
+    t = np.linspace(0.0, 2 * np.pi, n_angles, endpoint=False)
+    r, h = (float(cyl.radius), float(cyl.halfLength)) if n_angles else (0.0, float(cyl.halfLength))
+    t = t if n_angles else np.zeros(1)
+    local = [np.stack([r * np.cos(t), r * np.sin(t), np.full_like(t, z)], axis=1) for z in (-h, h)]
+    pts = np.concatenate(local) @ M_cyl.rotation.T + M_cyl.translation  # base frame
+    aabb = box.aabb_local
+    lo, hi = np.array(aabb.min_, dtype=float), np.array(aabb.max_, dtype=float)
+    centre, half = M_box.act((lo + hi) / 2), (hi - lo) / 2
+    u = (pts - centre) @ M_box.rotation  # coordinates along the box's axes
+    gap = np.maximum.reduce([u.min(axis=0) - half, -half - u.max(axis=0), np.zeros(3)])
+    return float(np.sqrt(gap @ gap))
+
+
+def test_a_cylinders_bound_against_a_box_is_its_support_gap():
+    """A cylinder against a fixed box is bounded by the gap between the box and the
+    cylinder's own box in the fixed box's frame (its support function along each axis),
+    lowered by the margin: at least the gap of its sampled rims' box less the margin and
+    the sampling's shortfall r (1 - cos(pi / n)), and (the soundness, as for every bound) at
+    most coal's distance + its tolerance. Over configurations about a wall in front of the
+    tip and in the bay, on every cylinder-box pair with a positive distance whose spheres'
+    bound is below the cutoff (the others keep it); the bound is tighter than the
+    capsule's on some."""
+    robot = load_robot()
+    tol = collision.COAL_TOLERANCE_M
+    margin = collision._BOUND_MARGIN_M
+    rng = np.random.default_rng(3)
+    walled, home = _wall_checker(robot, 0.003)
+    bay = CollisionChecker(robot, collision.load_environment(BAY_URDF))
+    cases = [(walled, home + rng.normal(0.0, 0.02, size=home.shape)) for _ in range(60)]
+    cases += [(bay, q) for q in _bay_configurations(robot, 60, 4)]
+    n_angles = 720
+    checked = tighter = 0
+    for checker, q in cases:
+        q = np.clip(q, robot.limits.q_min, robot.limits.q_max)
+        checker.least_bound(q)
+        tight, spheres = checker._tight.copy(), checker._lower.copy()
+        cutoff = checker._cutoff_m  # a pair beyond it by its spheres keeps their bound
+        every = checker.distances_unfiltered(q)  # also places the shapes at q
+        gm, gdata = checker.geometry, checker._gdata
+        for k, p in enumerate(checker._pairs):
+            a, b = p.a, p.b
+            oa, ob = gm.geometryObjects[a], gm.geometryObjects[b]
+            if oa.parentJoint == 0:
+                a, b, oa, ob = b, a, ob, oa
+            if not (isinstance(oa.geometry, coal.Cylinder) and ob.parentJoint == 0):
+                continue
+            if every[k] <= 0.0 or spheres[k] >= cutoff:
+                continue
+            sampled = _sampled_cylinder_box_gap(
+                oa.geometry, gdata.oMg[a], ob.geometry, gdata.oMg[b], n_angles
+            )
+            shortfall = float(oa.geometry.radius) * (1 - np.cos(np.pi / n_angles))
+            if sampled > 0.0:
+                assert tight[k] >= sampled - margin - shortfall - 1e-12
+                checked += 1
+                # the capsule's bound: the gap of its axis's box less the radius
+                axis_gap = _sampled_cylinder_box_gap(
+                    oa.geometry, gdata.oMg[a], ob.geometry, gdata.oMg[b], 0
+                )
+                tighter += tight[k] > axis_gap - float(oa.geometry.radius)
+            if tight[k] > 0.0:
+                assert tight[k] <= every[k] + tol
+    assert checked > 100
+    assert tighter > 0

@@ -2,9 +2,11 @@
 
 One pass over the chain (the joint frames as in `_kernels.chain_kinematics`) places each
 shape's bounding sphere and capsule; a pair's bound is the largest of: the spheres' distance,
-the distance of a moving shape's sphere to a fixed shape's bounding box, the distance of two
-moving shapes' capsules. Every one is a lower bound of the pair's true distance because each
-shape lies inside its sphere, box and capsule. Used by `core.collision.CollisionChecker`.
+the distance of a moving shape's sphere to a fixed shape's bounding box, the gap between that
+box and the moving shape's capsule (and, for a cylinder, its own support box in the fixed
+box's frame), the distance of two moving shapes' capsules. Every one is a lower bound of the
+pair's true distance because each shape lies inside its sphere, box and capsule (a cylinder
+inside its support box). Used by `core.collision.CollisionChecker`.
 
 Units: metres, in the base frame {1}.
 """
@@ -79,6 +81,7 @@ def _segment_distance(p1, q1, p2, q2):
         _F2,
         _F3,
         _F1,
+        _B1,
         nt.float64,
         nt.float64,
         nt.Array(nt.float64, 1, "A"),
@@ -106,6 +109,7 @@ def lower_bounds(
     box_h,
     seg_local,
     seg_r,
+    seg_cylinder,
     margin,
     cutoff,
     out,
@@ -120,6 +124,12 @@ def lower_bounds(
     fixed box's frame) minus the capsule's radius, whichever is largest; for a pair of two
     moving shapes, the distance of their capsules (shape g inside the capsule of radius
     `seg_r[g]` about the segment `seg_local[g]`, two points in its joint's frame) if larger.
+    A moving shape that is a cylinder (`seg_cylinder[g]`: radius `seg_r[g]`, axis the
+    segment) also bounds its pair with a fixed shape by the gap between that box and the
+    cylinder's own box in the fixed box's frame: along each of its unit axes n, the
+    cylinder spans its centre's coordinate +- (|a.n| h + r sqrt(1 - (a.n)^2)) (its support
+    function; a its axis, h its half length), which at the caps is up to r less than the
+    capsule's |a.n| h + r.
     The box and capsule bounds are lowered by `margin` [m], more than coal's distance
     tolerance, so that no pair the spheres' bound lets through is left out for a rounding.
 
@@ -143,6 +153,7 @@ def lower_bounds(
     R = np.zeros((n + 1, 3, 3))
     p = np.zeros((n + 1, 3))
     Rm = np.empty((3, 3))
+    ends = np.empty((3, 2))  # a segment's ends in a box's frame
     for r in range(3):
         R[0, r, r] = 1.0
     for i in range(n):
@@ -217,15 +228,30 @@ def lower_bounds(
             # its radius); only where there is a gap: a capsule whose segment enters the
             # box may penetrate by more than its radius
             s2 = 0.0
+            axis2 = 0.0  # |segment|^2, the cylinder's full length squared
             for r in range(3):
                 u0 = v0 = 0.0
                 for c2 in range(3):
                     u0 += box_R[j, c2, r] * (seg[g, 0, c2] - box_c[j, c2])
                     v0 += box_R[j, c2, r] * (seg[g, 1, c2] - box_c[j, c2])
+                ends[r, 0], ends[r, 1] = u0, v0
+                axis2 += (v0 - u0) * (v0 - u0)
                 gap = max(min(u0, v0) - box_h[j, r], -box_h[j, r] - max(u0, v0), 0.0)
                 s2 += gap * gap
             if s2 > 0.0:
                 bound = max(bound, math.sqrt(s2) - seg_r[g] - margin)
+            if seg_cylinder[g]:
+                # the cylinder's support along the box's axis r: (v0 - u0) = 2 h (a.n)
+                s2 = 0.0
+                for r in range(3):
+                    u0, v0 = ends[r, 0], ends[r, 1]
+                    an2 = (v0 - u0) * (v0 - u0) / axis2 if axis2 > 0.0 else 0.0
+                    w = 0.5 * abs(v0 - u0) + seg_r[g] * math.sqrt(max(0.0, 1.0 - an2))
+                    mid = 0.5 * (u0 + v0)
+                    gap = max(mid - w - box_h[j, r], -box_h[j, r] - (mid + w), 0.0)
+                    s2 += gap * gap
+                if s2 > 0.0:
+                    bound = max(bound, math.sqrt(s2) - margin)
             if bound > tight[k]:
                 tight[k] = bound
         else:

@@ -39,7 +39,7 @@ import pinocchio as pin
 
 from cram_teleop.core import description
 from cram_teleop.core import environment as _environment
-from cram_teleop.core._broad_phase import lower_bounds as _lower_bounds
+from cram_teleop.core._broad_phase import lower_bounds
 from cram_teleop.core._reach import MET, NOT_SHOWN, joint_levers, pair_reach, pair_reach_met
 from cram_teleop.core._rows import pair_gradients as _pair_gradients
 from cram_teleop.core.clearance import Clearance
@@ -241,10 +241,12 @@ class CollisionChecker:
             box_c.append(o.placement.act((lo_ + hi_) / 2))
             box_h.append((hi_ - lo_) / 2)
         # Each moving shape's capsule (a segment in its joint's frame, a radius): a
-        # cylinder's axis, a sphere's centre; any other shape, its bounding sphere.
-        seg_local, seg_r = [], []
+        # cylinder's axis, a sphere's centre; any other shape, its bounding sphere. A
+        # cylinder is flagged: against a fixed box it is also bounded by its own support.
+        seg_local, seg_r, seg_cylinder = [], [], []
         for o, c, r in zip(gm.geometryObjects, centres, radii, strict=True):
             shape = o.geometry
+            seg_cylinder.append(isinstance(shape, coal.Cylinder))
             if isinstance(shape, coal.Cylinder):
                 half = o.placement.rotation[:, 2] * float(shape.halfLength)
                 t = np.array(o.placement.translation, dtype=float)
@@ -280,6 +282,7 @@ class CollisionChecker:
             _readonly(np.array(box_h, dtype=float).reshape(-1, 3)),
             _readonly(np.array(seg_local, dtype=float).reshape(-1, 2, 3)),
             _readonly(np.array(seg_r, dtype=float)),
+            _readonly(np.array(seg_cylinder, dtype=np.bool_)),
             _BOUND_MARGIN_M,
         )
         self._lower = np.empty(len(pairs))
@@ -314,6 +317,14 @@ class CollisionChecker:
         self._reach_out = (np.empty(len(pairs)), np.empty(len(pairs)))
         self._missing = np.empty(max(1, len(pairs)), dtype=np.int64)
         self.near_reach_lowered = False  # `near_reach` listed a bound (its last call)
+        # The compiled entries' arguments checked once through the dispatchers, which
+        # reject any other type than their signature's (the entries do not check them).
+        q0 = np.zeros(model.nq)
+        lower_bounds(q0, *self._kernel_args, 0.0, self._lower, self._tight, self._candidates)
+        if self._lever is not None:
+            tail = (0.0, math.nan, 0.0, 1.0, 0.0, 1.0, self._missing)
+            ks = self._candidates, 0, self._tight, self._exact_m, self._lever, self._pa, self._pb
+            pair_reach_met(*ks, np.zeros(model.nv), *tail)
         # The robot's fixed geometry against the environment: checked once.
         if static:
             pin.updateGeometryPlacements(model, self._data, gm, self._gdata, pin.neutral(model))
@@ -373,7 +384,7 @@ class CollisionChecker:
         Nothing is recomputed when q is bit for bit the last q: the placements, the bounds
         and the exact distances already computed at it stay (they are functions of q
         alone)."""
-        q = np.asarray(q, dtype=float)
+        q = _vector(q)
         key = q.tobytes()
         if key != self._placed_at:
             self._placed_at = self._jacobians_at = None  # until both are done
@@ -607,8 +618,9 @@ class CollisionChecker:
         args = (self._candidates, self._n_candidates, self._tight, self._exact_m, self._lever)
         rest = (-xi * dt, d_i - d_s, d_s, 1.0 + REACH_ROUNDING, self._missing)
         by = COAL_TOLERANCE_M
+        dq = _vector(dq)
         while True:
-            r = pair_reach_met(*args, self._pa, self._pb, dq, d_i, by, *rest)
+            r = _pair_reach_met(*args, self._pa, self._pb, dq, d_i, by, *rest)
             if r == NOT_SHOWN:
                 by = math.nan  # the exact distances of every near pair
                 continue
@@ -621,8 +633,9 @@ class CollisionChecker:
         """The least of the broad phase's tight bounds over every pair at q [m] (inf: no
         pairs), without coal. When positive it is at most the clearance (the exact minimum)
         plus coal's tolerance `COAL_TOLERANCE_M`: each tight bound is a lower bound of its
-        pair's true distance (the shapes lie inside their spheres, boxes and capsules;
-        the box and capsule bounds are also lowered by `_BOUND_MARGIN_M`), and coal's
+        pair's true distance (the shapes lie inside their spheres, boxes and capsules, a
+        cylinder inside its box in a fixed box's frame; the box, capsule and cylinder bounds
+        are also lowered by `_BOUND_MARGIN_M`), and coal's
         distance of separate shapes is above the true one less its tolerance. Not a bound
         of a penetration depth (a negative value says only that some pair may touch).
 
@@ -666,6 +679,29 @@ class CollisionChecker:
 def _all_distances(model, data, gm, gdata, q):
     pin.computeDistances(model, data, gm, gdata, q)
     return gdata.distanceResults
+
+
+def compiled_entry(kernel):
+    """The machine code of a kernel compiled for one explicit signature, called through
+    its own Python wrapper (the arguments unboxed as the signature's types) without the
+    dispatcher's matching of each argument's type to the signature first (about 0.2 us an
+    argument: 3-4 us of the broad phase's 22). The caller passes exactly those types: the
+    checker's arrays are built with them, and `_update` and `reach_met` convert q and dq
+    to 1-D float64 (and check their dimension) before the call."""
+    (signature,) = kernel.signatures
+    return kernel.overloads[signature].entry_point
+
+
+_lower_bounds = compiled_entry(lower_bounds)
+_pair_reach_met = compiled_entry(pair_reach_met)
+
+
+def _vector(x: np.ndarray) -> np.ndarray:
+    """x as a 1-D float64 array (itself when it is one), for the compiled entries."""
+    x = np.asarray(x, dtype=float)
+    if x.ndim != 1:
+        raise ValueError(f"expected a 1-D joint vector, got shape {x.shape}")
+    return x
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
