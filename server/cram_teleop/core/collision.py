@@ -689,7 +689,10 @@ def compiled_entry(kernel):
     checker's arrays are built with them, and `_update` and `reach_met` convert q and dq
     to 1-D float64 (and check their dimension) before the call."""
     (signature,) = kernel.signatures
-    return kernel.overloads[signature].entry_point
+    try:  # numba's compile result; not a documented interface: the dispatcher if it moves
+        return kernel.overloads[signature].entry_point
+    except (AttributeError, KeyError):
+        return kernel  # the same results, 3-4 us slower
 
 
 _lower_bounds = compiled_entry(lower_bounds)
