@@ -5,7 +5,8 @@ Issue 15: the controller process at 500 Hz, idle, at most 15 % of one core. This
 process, no real-time priority), waits until the drive is enabled and the arm holds still,
 with a Zenoh subscriber to its status in this process (standing in for the web process, so
 that the statuses do go out), and reads each thread's CPU time (user + system, /proc/PID/task/TID/stat) over `--seconds`.
-Threads are grouped by their name: Zenoh's Tokio workers carry theirs (`rx-0`, `tx-0`,
+It prints the loop's period error too (median, worst p99 and max of the statistics the
+controller reports in the statuses received over the span). Threads are grouped by their name: Zenoh's Tokio workers carry theirs (`rx-0`, `tx-0`,
 `net-0`, `acc-0`, `app-0`, ...); Python's threads are all named after the process on
 Python 3.11, so the busiest of them is reported as the loop when it is the one that runs the
 ticks (`--py-spy` confirms it with a `py-spy dump`).
@@ -20,6 +21,7 @@ that run include its reads; use it for the split, not the total).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import subprocess
@@ -28,6 +30,8 @@ import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
+
+import numpy as np
 
 from cram_teleop.adapters.bus import open_session
 from cram_teleop.adapters.ctrl_bus import ctrl_keys
@@ -83,9 +87,16 @@ def main(seconds: float, warmup: float, record: bool, py_spy: bool, profile: str
             env=env,
         )
         statuses = [0]
+        loops: list[dict] = []  # the loop's timing statistics from statuses, during the span
 
         def on_status(sample) -> None:
             statuses[0] += 1
+            if measuring[0] and statuses[0] % 25 == 0:
+                loop = json.loads(sample.payload.to_bytes()).get("loop") or {}
+                if loop.get("period_error_p99_s") is not None:
+                    loops.append(loop)
+
+        measuring = [False]
 
         session = open_session("peer", [], [endpoint])
         sub = session.declare_subscriber(ctrl_keys("cram")["status"], on_status)
@@ -95,6 +106,7 @@ def main(seconds: float, warmup: float, record: bool, py_spy: bool, profile: str
             before = thread_cpu(ctrl.pid)
             proc_before = thread_cpu(drive.pid)
             t0, n0 = time.monotonic(), statuses[0]
+            measuring[0] = True
             if profile:
                 spy = [
                     "py-spy",
@@ -114,6 +126,7 @@ def main(seconds: float, warmup: float, record: bool, py_spy: bool, profile: str
             else:
                 time.sleep(seconds)
             span = time.monotonic() - t0
+            measuring[0] = False
             status_hz = (statuses[0] - n0) / span
             after = thread_cpu(ctrl.pid)
             proc_after = thread_cpu(drive.pid)
@@ -154,6 +167,16 @@ def main(seconds: float, warmup: float, record: bool, py_spy: bool, profile: str
     for name, s in sorted(groups.items(), key=lambda kv: -kv[1]):
         print(f"  {name:28s} {100 * s:6.1f} %")
     print(f"statuses received: {status_hz:.0f} Hz")
+    if loops:
+        med = 1e3 * float(np.median([lp["period_error_median_s"] for lp in loops]))
+        p99 = 1e3 * float(np.max([lp["period_error_p99_s"] for lp in loops]))
+        mx = 1e3 * float(np.max([lp["period_error_max_s"] for lp in loops]))
+        hz = float(np.median([lp["rate_hz"] for lp in loops]))
+        print(
+            f"loop period error over {len(loops)} statuses: median {med:.3f} ms, "
+            f"p99 (worst) {p99:.3f} ms, max {mx:.3f} ms; rate {hz:.0f} Hz, "
+            f"process CPU per tick {1e6 * total / hz:.0f} µs"
+        )
     print(f"drive-sim process: {100 * drive_total / span:.1f} % of one core")
     if dump:
         print(dump)

@@ -12,7 +12,7 @@ import threading
 import numpy as np
 import pytest
 
-from cram_teleop.control.rate import CATCH_UP_S, FixedRate
+from cram_teleop.control.rate import CATCH_UP_S, SLEEP_MAX_S, FixedRate
 
 PERIOD_S = 0.002
 
@@ -113,6 +113,62 @@ def test_setting_stop_ends_the_run_in_its_wait():
     runner.start()  # an hour between ticks: only `stop` can end the wait
     runner.join(30.0)
     assert not runner.is_alive() and len(ticks) == 1
+
+
+def run_with_sleep(n_ticks: int, period_s: float) -> tuple[SimClock, list, list]:
+    """`run` with a `sleep` that advances the simulated clock; `stop` set by tick n.
+    Returns the clock, the tick start times and the sleeps asked for."""
+    clock = SimClock()
+    sleeps: list[float] = []
+
+    def sleep(delay: float) -> None:
+        sleeps.append(delay)
+        clock.now += delay
+
+    rate = FixedRate(period_s, clock=clock, sleep=sleep)
+    starts: list[float] = []
+
+    def tick(now: float) -> None:
+        starts.append(now)
+        if len(starts) == n_ticks:
+            clock.set()  # set inside the tick: the run must end before the next one
+
+    rate.run(tick, clock)  # type: ignore[arg-type]
+    return clock, starts, sleeps
+
+
+def test_a_short_wait_sleeps_and_a_stop_set_meanwhile_ends_the_run_before_the_next_tick():
+    clock, starts, sleeps = run_with_sleep(20, PERIOD_S)
+    assert len(starts) == 20
+    assert clock.waits == []  # no wait on the stop event
+    assert sleeps == pytest.approx([PERIOD_S] * 19, abs=1e-9)  # none after the stop
+    for k, t in enumerate(starts):
+        assert t == pytest.approx(starts[0] + k * PERIOD_S, abs=1e-9)
+
+
+def test_a_wait_longer_than_the_sleep_cap_is_on_the_stop_event():
+    period_s = 2.0 * SLEEP_MAX_S
+    clock, starts, sleeps = run_with_sleep(5, period_s)
+    assert sleeps == []
+    # four waits between the ticks, the fifth (after the tick that set `stop`) ends the run
+    assert clock.waits == pytest.approx([period_s] * 5, abs=1e-9)
+    assert starts[-1] - starts[0] == pytest.approx(4 * period_s, abs=1e-9)
+
+
+def test_on_the_default_clock_a_stop_ends_a_run_of_short_periods_within_a_period():
+    """Real time: ticks 10 ms apart (slept); a stop set from another thread ends the run
+    after at most the tick already started and one sleep."""
+    stop = threading.Event()
+    ticks: list[float] = []
+    runner = threading.Thread(target=FixedRate(0.01).run, args=(ticks.append, stop), daemon=True)
+    runner.start()
+    while len(ticks) < 3:
+        threading.Event().wait(0.01)
+    stop.set()
+    runner.join(30.0)
+    n_at_stop = len(ticks)
+    assert not runner.is_alive()
+    assert n_at_stop == len(ticks)
 
 
 def test_a_non_positive_period_is_refused():

@@ -15,7 +15,7 @@ import threading
 import time
 from collections.abc import Callable
 
-__all__ = ["CATCH_UP_S", "OWN_STALL_PERIODS", "FixedRate", "next_tick_deadline"]
+__all__ = ["CATCH_UP_S", "OWN_STALL_PERIODS", "SLEEP_MAX_S", "FixedRate", "next_tick_deadline"]
 
 CATCH_UP_S = 0.1
 """How far behind its schedule a loop still catches up [s] (see `next_tick_deadline`)."""
@@ -26,6 +26,13 @@ OWN_STALL_PERIODS = 2.0
 scheduled): a watchdog of the other side's messages does not count it as their silence, the
 messages sent meanwhile being still in flight (`Controller.drive_fresh`, the drive
 simulator's command watchdog)."""
+
+
+SLEEP_MAX_S = 0.05
+"""The longest wait for the next tick spent in `time.sleep` [s] (`FixedRate.run`); a longer
+one waits on the stop event. A sleep is one `clock_nanosleep`; `threading.Event.wait` with a
+timeout takes a condition, a lock and a timed wait on it, several times the CPU per tick at
+500 Hz. A stop set during a sleep is seen when it ends: within this long."""
 
 
 def next_tick_deadline(
@@ -68,6 +75,9 @@ class FixedRate:
         catch_up_s: how far behind its schedule the loop still catches up [s]
             (`next_tick_deadline`); 0: a late tick re-phases, ticks are never run back to back
             to catch up.
+        sleep: how to wait up to `SLEEP_MAX_S` for the next tick (`time.sleep` on the
+            default clock). None (the default with another clock, whose time only the stop
+            event's owner moves): every wait is on the stop event.
 
     Attributes:
         ticks: ticks run so far (over every `run`).
@@ -80,6 +90,7 @@ class FixedRate:
         *,
         clock: Callable[[], float] = time.perf_counter,
         catch_up_s: float = CATCH_UP_S,
+        sleep: Callable[[float], object] | None = None,
     ) -> None:
         if not catch_up_s >= 0.0:
             raise ValueError(f"catch_up_s must be >= 0, got {catch_up_s!r}")
@@ -92,6 +103,9 @@ class FixedRate:
             fixed = float(period_s)
             self._period_s = lambda: fixed
         self._clock = clock
+        if sleep is None and clock is time.perf_counter:
+            sleep = time.sleep
+        self._sleep = sleep
         self.ticks = 0
         self.late = 0
 
@@ -99,10 +113,13 @@ class FixedRate:
         """Call `tick(now_s)` at once and then every period until `stop` is set.
 
         `now_s` is the clock when the tick starts [s]. A tick that raises ends the run
-        (catch what must not end the loop inside `tick`). Between ticks the loop waits on
-        `stop`, so setting it ends a run within one tick.
+        (catch what must not end the loop inside `tick`). Between ticks the loop sleeps (a
+        wait up to `SLEEP_MAX_S`, with a `sleep`) and then checks `stop`, or waits on `stop`
+        (a longer wait), so setting it ends a run within one period or `SLEEP_MAX_S`,
+        whichever is shorter.
         """
         clock = self._clock
+        sleep = self._sleep
         deadline = clock()
         while not stop.is_set():
             tick(clock())
@@ -114,5 +131,11 @@ class FixedRate:
                 self.late += 1
                 continue
             delay = deadline - clock()
-            if delay > 0.0 and stop.wait(delay):
+            if delay <= 0.0:
+                continue
+            if sleep is not None and delay <= SLEEP_MAX_S:
+                if stop.is_set():  # set during the tick: no sleep first
+                    return
+                sleep(delay)  # the while condition checks `stop` after it
+            elif stop.wait(delay):
                 return
