@@ -36,6 +36,13 @@ from cram_teleop.testing import free_port
 
 GIVE_UP_S = 20.0  # a test never waits longer than this for an answer
 LOAD_MARGIN_S = 3.0  # scheduling delay allowed on a shared 2-core machine
+CLOSE_WINDOW_S = 1.0
+"""How long `exchange` waits for the server's close after its last answer. A server that
+closes does it in the same step as that answer's write (the transport closes once its small
+buffer is written), so the FIN is in the client's socket with or right after the answer and
+only loopback delivery remains: any window far above that will do, and it must end before
+the keep-alive timer could close a connection the server meant to keep."""
+assert CLOSE_WINDOW_S < KEEP_ALIVE_TIMEOUT_S
 AUTH_LINE = f"Authorization: Bearer {TOKEN}\r\n".encode()
 GET_STATE = b"GET /api/v1/state HTTP/1.1\r\nHost: 127.0.0.1\r\n" + AUTH_LINE + b"\r\n"
 DATE_LINE = re.compile(rb"\r\ndate: [^\r]*")
@@ -46,7 +53,7 @@ class Served:
 
     def __init__(self, fast_path: bool) -> None:
         self.port_fake = StaticPort(BASE_STATUS)
-        self.lease = ControlLease(idle_timeout_s=3.0)
+        self.lease = ControlLease(idle_timeout_s=3.0)  # any: the fixed clock never expires it
         self.app = create_app(
             client=self.port_fake,
             lease=self.lease,
@@ -61,7 +68,7 @@ class Served:
         self.server = uvicorn.Server(uvicorn_config(self.app, "127.0.0.1", self.port))
         self.thread = threading.Thread(target=self.server.run, daemon=True)
         self.thread.start()
-        deadline = time.monotonic() + 30.0
+        deadline = time.monotonic() + GIVE_UP_S
         while not self.server.started:
             if time.monotonic() > deadline or not self.thread.is_alive():
                 raise AssertionError("uvicorn did not start")
@@ -73,7 +80,7 @@ class Served:
 
     def stop(self) -> None:
         self.server.should_exit = True
-        self.thread.join(timeout=10)
+        self.thread.join(timeout=GIVE_UP_S)
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +115,7 @@ def read_answer(
 
 def exchange(port: int, request: bytes, n_answers: int = 1) -> tuple[list[bytes], bool]:
     """Send `request` (one write) on a new connection and read `n_answers` responses, then
-    whether the server closed the connection after them (within 1 s)."""
+    whether the server closed the connection after them (within CLOSE_WINDOW_S)."""
     s = socket.create_connection(("127.0.0.1", port), timeout=GIVE_UP_S)
     try:
         s.sendall(request)
@@ -117,7 +124,7 @@ def exchange(port: int, request: bytes, n_answers: int = 1) -> tuple[list[bytes]
             answer, rest = read_answer(s, rest, head_only=request.startswith(b"HEAD "))
             answers.append(answer)
         assert rest == b"", rest[:200]
-        s.settimeout(1.0)
+        s.settimeout(CLOSE_WINDOW_S)
         try:
             closed = s.recv(1) == b""
         except TimeoutError:
@@ -373,7 +380,10 @@ def test_an_idle_connection_is_closed_at_the_keep_alive_timeout_after_an_early_a
         closed_after = time.monotonic() - answered_at
     finally:
         s.close()
-    assert KEEP_ALIVE_TIMEOUT_S - 0.5 <= closed_after <= KEEP_ALIVE_TIMEOUT_S + LOAD_MARGIN_S
+    # the server arms its timer as it writes the answer, before the client reads it: the
+    # client's delay in between (a scheduling delay) is all that can make it look early
+    lo, hi = KEEP_ALIVE_TIMEOUT_S - LOAD_MARGIN_S, KEEP_ALIVE_TIMEOUT_S + LOAD_MARGIN_S
+    assert lo <= closed_after <= hi
 
 
 def test_only_the_httptools_protocol_of_an_app_with_the_fast_path_answers_early():
