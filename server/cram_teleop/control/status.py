@@ -94,10 +94,6 @@ class Mode(str, Enum):
     DRIVE_FAULT = "DRIVE_FAULT"  # bad drive states latched a hold
 
 
-_CODES: dict[tuple[Activity, tuple[Condition, ...]], StatusCode] = {}
-_CODES_LIMIT = 1024  # 8 activities x the ordered condition tuples a controller makes: 512
-
-
 def classify(activity: Activity, conditions: tuple[Condition, ...]) -> StatusCode:
     """The single most important code: a refusal first; then a finished move (reached or
     given up), which no advisory condition hides; then the braking after an expired jog;
@@ -107,12 +103,7 @@ def classify(activity: Activity, conditions: tuple[Condition, ...]) -> StatusCod
     A pure function of its arguments, looked up once computed (`_classify` computes it):
     the controller asks it every tick, almost always the same question."""
     try:
-        return _CODES[activity, conditions]
-    except KeyError:
-        code = _classify(activity, conditions)
-        if len(_CODES) < _CODES_LIMIT:
-            _CODES[activity, conditions] = code
-        return code
+        return _classify_cached(activity, conditions)
     except TypeError:  # unhashable conditions (a list)
         return _classify(activity, conditions)
 
@@ -138,6 +129,10 @@ def _classify(activity: Activity, conditions: tuple[Condition, ...]) -> StatusCo
             return StatusCode.NEAR_SINGULAR
         return StatusCode.TRACKING
     return StatusCode.IDLE
+
+
+_classify_cached = functools.lru_cache(maxsize=1024)(_classify)
+"""8 activities x the ordered condition tuples a controller makes: at most 512 keys."""
 
 
 # --- the JSON form's vocabulary ------------------------------------------------------------
