@@ -95,6 +95,11 @@ class SpaceGuard:
         # minimum, or the broad phase's least bound), and whether it is the exact one
         self._least_m, self._least_exact = self._clearance.min_m, True
         self._near: tuple[np.ndarray, NearPairs] | None = None  # this tick's pairs
+        # the end effector's position at the last configuration the speed check evaluated
+        # (its bytes, the position): a binding tick's final FK is, bit for bit, the next
+        # binding tick's FK at its commanded configuration (`_within_speed`)
+        self._fk_at: tuple[bytes, np.ndarray] | None = None
+        self._task: np.ndarray | None = None  # the projection's task matrix, reused
 
     @property
     def clearance(self) -> Clearance:
@@ -259,38 +264,60 @@ class SpaceGuard:
             # metric is built
         scale = limits.v_max * dt
         v_lim, w_lim = speeds[0] * dt, speeds[1] * dt
-        task = TASK_WEIGHT * np.vstack([J[:3] / v_lim, J[3:] / w_lim])
+        # TASK_WEIGHT * vstack([J[:3] / v_lim, J[3:] / w_lim]), the same operations per
+        # element, into one reused array
+        task = self._task
+        if task is None or task.shape != J.shape:
+            task = self._task = np.empty(J.shape)
+        np.divide(J[:3], v_lim, out=task[:3])
+        np.divide(J[3:], w_lim, out=task[3:])
+        np.multiply(TASK_WEIGHT, task, out=task)
         p = project_step(dq, rows, *box, scale, task, unmet=True)
         if not p.feasible:  # the acceleration rows forbid it: keep position and velocity
             p = project_step(dq, rows, *step_bounds(q, limits, dt), scale, task, unmet=True)
         if p.limited:
-            return _within_speed(robot, q, J, p, dt, speeds)
+            return self._within_speed(robot, q, J, p, dt, speeds)
         if not p.feasible:
             return np.zeros_like(q)  # nothing meets the rows: stand still
         return None
 
+    def _within_speed(
+        self,
+        robot: Robot,
+        q: np.ndarray,
+        J: np.ndarray,
+        p: Projection,
+        dt: float,
+        speeds: tuple[float, float],
+    ) -> np.ndarray:
+        """The projected step scaled down to the end-effector speed limits (linearised, then
+        on the true displacement, as `motion.limit_ee_speed`). Scaling by s in [0, 1] keeps
+        every damper row whose bound is <= 0 (a pair at or above d_s).
 
-def _within_speed(
-    robot: Robot,
-    q: np.ndarray,
-    J: np.ndarray,
-    p: Projection,
-    dt: float,
-    speeds: tuple[float, float],
-) -> np.ndarray:
-    """The projected step scaled down to the end-effector speed limits (linearised, then on
-    the true displacement, as `motion.limit_ee_speed`). Scaling by s in [0, 1] keeps every
-    damper row whose bound is <= 0 (a pair at or above d_s)."""
-    dq = p.dq
-    v_lim, w_lim = speeds[0] * dt, speeds[1] * dt
-    nv, nw = float(np.linalg.norm(J[:3] @ dq)), float(np.linalg.norm(J[3:] @ dq))
-    scale = min(1.0, v_lim / nv if nv > 0 else 1.0, w_lim / nw if nw > 0 else 1.0)
-    if scale < 1.0:
-        dq = dq * scale
-    T = robot.fk(q)
-    for _ in range(3):
-        moved = float(np.linalg.norm(robot.fk(q + dq)[:3, 3] - T[:3, 3]))
-        if moved <= v_lim or math.isclose(moved, 0.0):
-            break
-        dq = dq * (0.999 * v_lim / moved)
-    return dq
+        The norms are `np.linalg.norm`'s own operations (the square root of `x.dot(x)`)
+        without its dispatch; the end effector's position at q is the one this check
+        evaluated last when q is that configuration bit for bit (the previous binding
+        tick's final step, which the controller commanded), else `robot.fk(q)`: the same
+        function of the same q, so the same bits."""
+        dq = p.dq
+        v_lim, w_lim = speeds[0] * dt, speeds[1] * dt
+        lin, ang = J[:3] @ dq, J[3:] @ dq
+        nv, nw = math.sqrt(lin.dot(lin)), math.sqrt(ang.dot(ang))
+        scale = min(1.0, v_lim / nv if nv > 0 else 1.0, w_lim / nw if nw > 0 else 1.0)
+        if scale < 1.0:
+            dq = dq * scale
+        key = q.tobytes()
+        if self._fk_at is not None and self._fk_at[0] == key:
+            p0 = self._fk_at[1]
+        else:
+            p0 = robot.fk(q)[:3, 3].copy()
+        for _ in range(3):
+            q_try = q + dq
+            p1 = robot.fk(q_try)[:3, 3].copy()
+            self._fk_at = (q_try.tobytes(), p1)
+            d = p1 - p0
+            moved = math.sqrt(d.dot(d))
+            if moved <= v_lim or math.isclose(moved, 0.0):
+                break
+            dq = dq * (0.999 * v_lim / moved)
+        return dq

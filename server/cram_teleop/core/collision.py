@@ -456,9 +456,10 @@ class CollisionChecker:
             self._jacobians_at = self._placed_at
         if not ks:
             return np.zeros((0, self._model.nv))
-        geo = np.empty((len(results), 3, 3))  # p_a, p_b, n (filled: no nested list)
-        for i, r in enumerate(results):
-            geo[i, 0], geo[i, 1], geo[i, 2] = r.getNearestPoint1(), r.getNearestPoint2(), r.normal
+        flat = []  # p_a, p_b, n of each pair: one conversion of 3 m vectors (3,)
+        for r in results:
+            flat += (r.getNearestPoint1(), r.getNearestPoint2(), r.normal)
+        geo = np.array(flat, dtype=float).reshape(len(results), 3, 3)
         out = np.empty((len(ks), self._model.nv))
         _pair_gradients(geo, self._data.J, self._support, self._pa, self._pb, np.array(ks), out)
         return out
@@ -554,7 +555,7 @@ class CollisionChecker:
         """
         self._raise_cutoff(within_m)
         ks, results = self._near(q, within_m)
-        d = np.array([r.min_distance for r in results], dtype=float)
+        d = self._exact_m[ks]  # each result's `min_distance`, stored at `_exact_distance`
         return NearPairs(d, self._gradients(q, ks, results))
 
     def near_reach(

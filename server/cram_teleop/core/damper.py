@@ -167,7 +167,9 @@ def met_within_rows(
 
 def satisfied(rows: DamperRows, dq: np.ndarray, tol_m: float = 0.0) -> bool:
     """Whether `dq` satisfies every row of (1), within `tol_m` [m]."""
-    return bool((rows.G @ dq >= rows.b - tol_m).all())
+    # b - 0.0 is b, element for element: the subtraction only when there is a tolerance
+    b = rows.b if tol_m == 0.0 else rows.b - tol_m
+    return bool((rows.G @ dq >= b).all())
 
 
 def project_step(
