@@ -13,11 +13,16 @@ three scenarios side by side:
   it, so the damper binds.
 
 The scenarios run interleaved in blocks of ticks (a, b, c, then b, c, a, ...), so that the
-load of a shared machine falls on all three alike. Each tick's wall time is taken around
-`tick` alone, with the status detail (the measures) on every 25th tick as the 500 Hz loop
-asks for it at a 20 Hz status. Prints per scenario the median, p99 and max [µs], the
-differences of the median and p99 from (a) against issue 14's targets (median <= +100 µs,
-p99 <= +250 µs), the share of ticks on which the damper bound (NEAR_COLLISION: the step
+load of a shared machine falls on all three alike. Each tick is timed around `tick` alone,
+by two clocks: wall time (`time.perf_counter_ns`) and this thread's CPU time
+(`time.thread_time_ns`, CLOCK_THREAD_CPUTIME_ID), which leaves out what is not the tick's
+own work: the time the thread waits while other processes run on the shared cores, and the
+hypervisor's pauses of the virtual machine (its ~100 ms stalls, which dominate wall-clock
+p99s here). The status detail (the measures) is asked on every 25th tick as the 500 Hz
+loop asks for it at a 20 Hz status. Prints, per clock, per scenario the median, p99 and max
+[µs], the differences of the median and p99 from (a) against issue 14's targets (median <=
++100 µs, p99 <= +250 µs) and as a share of (a)'s own median and p99 in the same run (the
+machine's speed changes between sessions; the share does not follow it), the share of ticks on which the damper bound (NEAR_COLLISION: the step
 changed) and on which the guard held, and a digest of every command (position and velocity
 bytes): (b)'s must equal (a)'s (the paper's step, bit for bit, where no row binds), and a
 change that keeps the commands keeps all three digests.
@@ -92,7 +97,8 @@ class Rig:
         self.dt = config.dt
         self.targets = targets
         self.t, self.seq, self.q = 0.0, 0, np.array(q0, dtype=float)
-        self.times_ns: list[int] = []
+        self.times_ns: list[int] = []  # wall time of each timed tick
+        self.cpu_ns: list[int] = []  # this thread's CPU time of each timed tick
         self.limited = self.held = self.ticks = 0
         self.digest = hashlib.sha256()
         self.sampled_q: list[np.ndarray] = []  # every LEAST_EVERY-th command, untimed
@@ -107,13 +113,16 @@ class Rig:
         detail = (self.ctrl.ticks + 1) % DETAIL_EVERY == 0
         if timed and self.profiler is not None:
             self.profiler.enable()
+        c0 = time.thread_time_ns()
         t0 = time.perf_counter_ns()
         cmd, status = self.ctrl.tick(self.t, inputs, detail=detail)
         elapsed = time.perf_counter_ns() - t0
+        cpu = time.thread_time_ns() - c0
         if timed and self.profiler is not None:
             self.profiler.disable()
         if timed:
             self.times_ns.append(elapsed)
+            self.cpu_ns.append(cpu)
             self.ticks += 1
             self.limited += Condition.NEAR_COLLISION in status.conditions
             self.held += Condition.COLLISION_STOP in status.conditions
@@ -230,26 +239,32 @@ def main(
         f"blocks of {block}; {len(targets)} targets, each held {TARGET_TICKS} ticks; "
         f"d_i = {d_i * 1e3:.0f} mm, d_s = {config.security_distance_m * 1e3:.0f} mm"
     )
-    print(
-        "| scenario | median µs | p99 µs | max µs | Δ median µs | Δ p99 µs | damper bound | held |"
-    )
-    print("|---|---|---|---|---|---|---|---|")
-    ref = None
-    for name, rig in rigs.items():
-        t = np.asarray(rig.times_ns) / 1e3
-        med, p99 = float(np.median(t)), float(np.percentile(t, 99))
-        if ref is None:
-            ref = (med, p99)
-            delta = "| — | —"
-        else:
-            dm, dp = med - ref[0], p99 - ref[1]
-            ok_m = "met" if dm <= MEDIAN_TARGET_US else "missed"
-            ok_p = "met" if dp <= P99_TARGET_US else "missed"
-            delta = f"| {dm:+.1f} ({ok_m}) | {dp:+.1f} ({ok_p})"
+    for clock, attr in (("wall time", "times_ns"), ("thread CPU time", "cpu_ns")):
+        print(f"# {clock} of each tick [µs]; Δ: over (a) in this run, also as a share of (a)'s")
         print(
-            f"| {name} | {med:.1f} | {p99:.1f} | {t.max():.1f} {delta} | "
-            f"{100 * rig.limited / rig.ticks:.1f} % | {100 * rig.held / rig.ticks:.1f} % |"
+            "| scenario | median µs | p99 µs | max µs | Δ median µs | Δ p99 µs | "
+            "Δ median / (a) | Δ p99 / (a) | damper bound | held |"
         )
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        ref = None
+        for name, rig in rigs.items():
+            t = np.asarray(getattr(rig, attr)) / 1e3
+            med, p99 = float(np.median(t)), float(np.percentile(t, 99))
+            if ref is None:
+                ref = (med, p99)
+                delta = "| — | — | — | —"
+            else:
+                dm, dp = med - ref[0], p99 - ref[1]
+                ok_m = "met" if dm <= MEDIAN_TARGET_US else "missed"
+                ok_p = "met" if dp <= P99_TARGET_US else "missed"
+                delta = (
+                    f"| {dm:+.1f} ({ok_m}) | {dp:+.1f} ({ok_p}) | "
+                    f"{100 * dm / ref[0]:+.0f} % | {100 * dp / ref[1]:+.0f} %"
+                )
+            print(
+                f"| {name} | {med:.1f} | {p99:.1f} | {t.max():.1f} {delta} | "
+                f"{100 * rig.limited / rig.ticks:.1f} % | {100 * rig.held / rig.ticks:.1f} % |"
+            )
     # the least obstacle distance of each scenario's commands: (a)'s and (b)'s in the bay,
     # (c)'s with its wall
     probes = [collision.CollisionChecker(robot, e) for e in (bay, bay, walled, walled)]
