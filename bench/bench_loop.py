@@ -76,6 +76,7 @@ def sample_loop(client: ControllerClient, seconds: float) -> dict:
         "rate_hz": float(np.median(rate)),
         "median_ms": 1e3 * float(np.median(med)),
         "p99_ms": 1e3 * float(np.max(p99)),
+        "p99_median_ms": 1e3 * float(np.median(p99)),  # the typical sample's, beside the worst
         "max_ms": 1e3 * float(np.max(mx)),
     }
 
@@ -343,6 +344,9 @@ def start_load(api_port: int, viser_port: int, token: str, seconds: float, brows
     from playwright.sync_api import sync_playwright
 
     stop = threading.Event()
+    opened: list = []  # the pages that loaded the scene (`stop.opened`)
+    errors: list[str] = []  # why a page did not load (`stop.errors`)
+    stop.opened, stop.errors = opened, errors
 
     def api_load():
         with httpx.Client(
@@ -362,7 +366,16 @@ def start_load(api_port: int, viser_port: int, token: str, seconds: float, brows
             b = launch_chromium(p)
             pages = [b.new_page() for _ in range(browsers)]
             for page in pages:
-                page.goto(f"http://127.0.0.1:{viser_port}")
+                for attempt in range(20):  # the scene's port may open after the controller
+                    try:
+                        page.goto(f"http://127.0.0.1:{viser_port}")
+                        break
+                    except Exception as e:  # playwright's Error: refused while not up yet
+                        errors.append(str(e).splitlines()[0])
+                        if attempt == 19 or stop.is_set():
+                            raise
+                        time.sleep(1.0)
+                opened.append(page)
             while not stop.is_set():
                 time.sleep(0.2)
             b.close()
@@ -432,7 +445,13 @@ def run_load(seconds: float, env: str | None, rate: int = 500) -> dict:
     try:
         with open_session("peer", [], [f"tcp/127.0.0.1:{zport}"]) as session:
             client = ControllerClient(session, "cram")
-            if client.wait_status(lambda s: s["drive_connected"] and s["enabled"], 60) is None:
+            up = client.wait_status(lambda s: s["drive_connected"] and s["enabled"], 60)
+            for _ in range(3):  # a host pause beyond the drive timeout at start: DRIVE_LOST,
+                if up is not None:  # which waits for an explicit enable
+                    break
+                client.enable("bench")
+                up = client.wait_status(lambda s: s["drive_connected"] and s["enabled"], 10)
+            if up is None:
                 raise SystemExit(f"serve did not start: {client.status}")
             st0 = steal_ticks()
             base = sample_loop(client, seconds)
@@ -441,13 +460,22 @@ def run_load(seconds: float, env: str | None, rate: int = 500) -> dict:
                 f"| {rate} Hz, serve with scene, recording, no clients{where}, steal {base['steal']:.1f} % | {base['rate_hz']:.1f} | {base['median_ms']:.3f} | {base['p99_ms']:.3f} | {base['max_ms']:.3f} |"
             )
             stop, threads = start_load(api, viser, token, seconds)
+            ready = time.monotonic() + 90  # Chromium can take tens of seconds to start here
+            while len(stop.opened) < 3 and time.monotonic() < ready:
+                time.sleep(0.2)
             time.sleep(3)
             st0 = steal_ticks()
             loaded = sample_loop(client, seconds)
             loaded["steal"] = steal_share(st0, steal_ticks())
+            loaded["browsers"] = len(stop.opened)
             stop.set()
+            if loaded["browsers"] < 3:  # said in the row and in the summary: not the full load
+                print(
+                    f"only {loaded['browsers']} of 3 browsers loaded the scene in time "
+                    f"({len(stop.errors)} failed attempts, the last: {stop.errors[-1:]})"
+                )
             print(
-                f"| {rate} Hz, 3 browsers + 200 req/s API + recording{where}, steal {loaded['steal']:.1f} % | {loaded['rate_hz']:.1f} | {loaded['median_ms']:.3f} | {loaded['p99_ms']:.3f} | {loaded['max_ms']:.3f} |"
+                f"| {rate} Hz, {loaded['browsers']} browsers + 200 req/s API + recording{where}, steal {loaded['steal']:.1f} % | {loaded['rate_hz']:.1f} | {loaded['median_ms']:.3f} | {loaded['p99_ms']:.3f} | {loaded['max_ms']:.3f} |"
             )
             for t in threads:
                 t.join(10)
@@ -491,14 +519,17 @@ def main(
                     r = run_load(seconds, env, rate)
                     results.setdefault("loaded", []).append((run + 1, rate, env, r))
         print(
-            "\nloaded runs (worst 0.5 s sample of each): run, rate, p99 [ms], max [ms], and the "
-            "share of the time the hypervisor stole (bench_host_pauses.py)"
+            "\nloaded runs (worst 0.5 s sample of each): run, rate, p99 [ms], max [ms], the "
+            "median over the samples of the p99 [ms] (each sample's p99 is over the "
+            "controller's own window), and the share of the time the hypervisor stole "
+            "(bench_host_pauses.py)"
         )
         for run, rate, env, r in results["loaded"]:
             where = f" in {os.path.basename(env)}" if env else ""
             print(
                 f"  run {run}, {rate} Hz{where}: p99 {r['p99_ms']:.3f}, max {r['max_ms']:.3f}, "
-                f"steal {r['steal']:.1f} %"
+                f"median sample's p99 {r['p99_median_ms']:.3f}, steal {r['steal']:.1f} %, "
+                f"{r['browsers']} of 3 browsers"
             )
     if skip_bare:
         print(f"{os.cpu_count()} CPUs, load average at the end {os.getloadavg()[0]:.1f}")
