@@ -31,6 +31,7 @@ import collections
 import time
 
 import numpy as np
+import pinocchio as pin
 
 from bench_space_tick import START_Q, Rig, target_cycle, wall_environment
 from cram_teleop.control import space
@@ -46,7 +47,6 @@ CALLS = {
         "_near",
         "least_bound",
         "clearance",
-        "_exact_distance",
     ),
     space.SpaceGuard: ("step", "_project", "_within_speed"),
 }
@@ -74,6 +74,7 @@ def instrument(spent: collections.Counter, calls: collections.Counter) -> None:
             wrap(owner, name, f"{owner.__name__}.{name}")
     for name in MODULE_CALLS:
         wrap(space, name, name)
+    wrap(pin, "computeDistance", "coal distance (pin.computeDistance)")  # read at each call
 
 
 def kind_of(calls: collections.Counter) -> str:
@@ -83,7 +84,7 @@ def kind_of(calls: collections.Counter) -> str:
         return "rows, met or shortened"
     if calls["CollisionChecker.clearance"]:
         return "exact clearance"
-    if calls["CollisionChecker._exact_distance"]:
+    if calls["coal distance (pin.computeDistance)"]:
         return "coal for the reach test only"
     return "no coal"
 
@@ -106,7 +107,7 @@ def main(ticks: int = 4000) -> None:
         calls.clear()
         rig.run(1)
         kind = kind_of(calls)
-        kinds[kind].append((rig.cpu_ns[-1] / 1e3, calls["CollisionChecker._exact_distance"]))
+        kinds[kind].append((rig.cpu_ns[-1] / 1e3, calls["coal distance (pin.computeDistance)"]))
         if kind == "rows, projected":
             n_projected += 1
             per_call.update(spent)

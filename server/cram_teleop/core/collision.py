@@ -419,6 +419,24 @@ class CollisionChecker:
             self._exact_m[k] = r.min_distance
         return r
 
+    def _exact_distances(self, ks: list[int]) -> None:
+        """The coal distances of pairs `ks` at `_update`'s q that are not computed yet, in
+        that order (as `_exact_distance` one by one, with the shapes placed once)."""
+        exact = self._exact
+        todo = [k for k in ks if k not in exact]
+        if not todo:
+            return
+        self._place()
+        gm, gdata, exact_m, distance = (
+            self.geometry,
+            self._gdata,
+            self._exact_m,
+            pin.computeDistance,
+        )
+        for k in todo:
+            r = exact[k] = distance(gm, gdata, k)
+            exact_m[k] = r.min_distance
+
     def _near(self, q: np.ndarray, within_m: float) -> tuple[list[int], list]:
         """The pairs nearer than `within_m` at q, nearest first (ties in pair order): their
         indices and coal results."""
@@ -434,8 +452,10 @@ class CollisionChecker:
                 (self._lower < within_m) & ((tight < within_m) | (tight <= 0.0))
             ).tolist()
         near = []
+        self._exact_distances(maybe)
+        exact = self._exact
         for k in maybe:
-            r = self._exact_distance(k)
+            r = exact[k]
             if r.min_distance < within_m:
                 near.append((r.min_distance, k, r))
         near.sort(key=lambda e: e[:2])
@@ -588,8 +608,7 @@ class CollisionChecker:
             if m >= 0:
                 self.near_reach_lowered = lower and bool(self._missing[0])
                 return d[:m].copy(), reach[:m].copy()
-            for k in self._missing[:-m].tolist():
-                self._exact_distance(k)
+            self._exact_distances(self._missing[:-m].tolist())
 
     def reach_met(
         self, q: np.ndarray, dq: np.ndarray, damper: tuple[float, float, float, float]
@@ -627,8 +646,7 @@ class CollisionChecker:
                 continue
             if r >= 0:
                 return r == MET
-            for k in self._missing[:-r].tolist():
-                self._exact_distance(k)
+            self._exact_distances(self._missing[:-r].tolist())
 
     def least_bound(self, q: np.ndarray) -> float:
         """The least of the broad phase's tight bounds over every pair at q [m] (inf: no
