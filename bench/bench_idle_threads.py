@@ -11,7 +11,12 @@ controller reports in the statuses received over the span). Threads are grouped 
 Python 3.11, so the busiest of them is reported as the loop when it is the one that runs the
 ticks (`--py-spy` confirms it with a `py-spy dump`).
 
-    python bench/bench_idle_threads.py [--seconds 10] [--record] [--py-spy] [--profile FILE]
+    python bench/bench_idle_threads.py [--seconds 10] [--record [--record-in-process]]
+        [--py-spy] [--profile FILE]
+
+With `--record` the controller records in a recorder process of its own (its default): that
+process's CPU is printed on a line of its own, outside the controller process's total;
+`--record-in-process` records in the controller process's writer thread instead.
 
 `--profile FILE` samples the controller with `py-spy record --nonblocking --threads` over the
 measured span instead (py-spy reads the process from outside at 250 Hz; the CPU figures of
@@ -68,7 +73,39 @@ def wait_enabled(proc_out: Path, deadline_s: float) -> None:
     raise SystemExit(f"the controller did not start; its log:\n{proc_out.read_text()}")
 
 
-def main(seconds: float, warmup: float, record: bool, py_spy: bool, profile: str | None) -> int:
+def children(pid: int) -> list[int]:
+    """The processes whose parent is `pid`."""
+    out = []
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                text = (proc / "stat").read_text()
+            except OSError:
+                continue
+            if int(text.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(proc.name))
+    return out
+
+
+def process_cpu(pids: list[int]) -> float:
+    """User + system CPU time [s] of the threads of `pids` so far."""
+    total = 0.0
+    for pid in pids:
+        try:
+            total += sum(cpu for _, cpu in thread_cpu(pid).values())
+        except OSError:
+            pass
+    return total
+
+
+def main(
+    seconds: float,
+    warmup: float,
+    record: bool,
+    py_spy: bool,
+    profile: str | None,
+    in_process: bool = False,
+) -> int:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     tmp = Path(tempfile.mkdtemp(prefix="cram-idle-"))
@@ -77,6 +114,8 @@ def main(seconds: float, warmup: float, record: bool, py_spy: bool, profile: str
     ctrl_args = ["controller", "--zenoh-listen", endpoint, "--data-dir", str(tmp / "data")]
     if not record:
         ctrl_args.append("--no-record")
+    elif in_process:
+        ctrl_args.append("--record-in-process")
     log_c, log_d = tmp / "controller.log", tmp / "drive.log"
     with log_c.open("w") as fc, log_d.open("w") as fd:
         ctrl = subprocess.Popen([*cli, *ctrl_args], stdout=fc, stderr=subprocess.STDOUT, env=env)
@@ -105,6 +144,8 @@ def main(seconds: float, warmup: float, record: bool, py_spy: bool, profile: str
             time.sleep(warmup)  # imports done, the drive settled and enabled, the arm at rest
             before = thread_cpu(ctrl.pid)
             proc_before = thread_cpu(drive.pid)
+            kids = children(ctrl.pid)  # the recorder process, if any
+            kids_before = process_cpu(kids)
             t0, n0 = time.monotonic(), statuses[0]
             measuring[0] = True
             if profile:
@@ -130,6 +171,7 @@ def main(seconds: float, warmup: float, record: bool, py_spy: bool, profile: str
             status_hz = (statuses[0] - n0) / span
             after = thread_cpu(ctrl.pid)
             proc_after = thread_cpu(drive.pid)
+            kids_cpu = process_cpu(kids) - kids_before
             dump = ""
             if py_spy and shutil.which("py-spy"):
                 dump = subprocess.run(
@@ -162,7 +204,10 @@ def main(seconds: float, warmup: float, record: bool, py_spy: bool, profile: str
     drive_total = sum(
         cpu - proc_before.get(tid, ("", 0.0))[1] for tid, (_, cpu) in proc_after.items()
     )
-    print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; recording {record}")
+    where = "" if not record else " (in process)" if in_process else " (recorder process)"
+    print(
+        f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; recording {record}{where}"
+    )
     print(f"controller process at rest over {span:.1f} s: {100 * total:.1f} % of one core")
     for name, s in sorted(groups.items(), key=lambda kv: -kv[1]):
         print(f"  {name:28s} {100 * s:6.1f} %")
@@ -178,6 +223,10 @@ def main(seconds: float, warmup: float, record: bool, py_spy: bool, profile: str
             f"process CPU per tick {1e6 * total / hz:.0f} µs"
         )
     print(f"drive-sim process: {100 * drive_total / span:.1f} % of one core")
+    if kids:
+        print(
+            f"controller's child processes ({len(kids)}): {100 * kids_cpu / span:.1f} % of one core"
+        )
     if dump:
         print(dump)
     return 0
@@ -188,7 +237,10 @@ if __name__ == "__main__":
     parser.add_argument("--seconds", type=float, default=10.0, help="measured span [s] (10)")
     parser.add_argument("--warmup", type=float, default=4.0, help="after start-up [s] (4)")
     parser.add_argument("--record", action="store_true", help="record the session too")
+    parser.add_argument(
+        "--record-in-process", action="store_true", help="with --record: the writer thread"
+    )
     parser.add_argument("--py-spy", action="store_true", help="print a py-spy dump after")
     parser.add_argument("--profile", metavar="FILE", help="py-spy record into FILE (raw)")
     a = parser.parse_args()
-    raise SystemExit(main(a.seconds, a.warmup, a.record, a.py_spy, a.profile))
+    raise SystemExit(main(a.seconds, a.warmup, a.record, a.py_spy, a.profile, a.record_in_process))

@@ -16,7 +16,15 @@ tick" (the command written on every tick, as format 3 did; the prediction kept) 
 prediction" (a key tick every tick: the time and measured position as doubles, as format 3
 wrote them; the command still only on status ticks).
 
-    python bench/bench_recorder.py [--ticks 5000] [--repeats 3] [--variants]
+`--process` adds format 4 through `RecorderProcess` (the encoding and writing in a recorder
+process): the CPU per tick is `on_tick`'s alone (all that it costs the controller process:
+the frame, and every 10th tick the pipe write); no tick may be dropped (a line says so if
+any was). Its bytes are those of the recorder process's file. `--paced` feeds every row's
+ticks at the session's rate (time.sleep after each, as the loop does; the caches are then
+as cold as live), back to back without it.
+
+    python bench/bench_recorder.py [--ticks 5000] [--repeats 3] [--variants] [--process]
+        [--paced]
 """
 
 from __future__ import annotations
@@ -35,6 +43,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "server"))
 
 from cram_teleop.adapters.recorder import SessionRecorder, robot_info
+from cram_teleop.adapters.recorder_proc import RecorderProcess
 from cram_teleop.adapters.recording_channels import TickEncoder
 from cram_teleop.adapters.recording_format import floats
 from cram_teleop.control.config import ControllerConfig
@@ -95,7 +104,22 @@ class _NoPrediction(TickEncoder):
 VARIANTS = {"command every tick": _CommandEveryTick, "no prediction": _NoPrediction}
 
 
-def measure(robot, ctrl, items, rate_hz: float, encoding: str, folder: Path):
+def _pace(rate_hz: float, paced: bool):
+    """A function to call after each tick: sleeps until the next tick time when `paced`."""
+    if not paced:
+        return lambda: None
+    dt, t_next = 1.0 / rate_hz, [time.monotonic()]
+
+    def wait() -> None:
+        t_next[0] += dt
+        pause = t_next[0] - time.monotonic()
+        if pause > 0:
+            time.sleep(pause)
+
+    return wait
+
+
+def measure(robot, ctrl, items, rate_hz: float, encoding: str, folder: Path, paced=False):
     """(per-tick CPU [µs] array, on_tick CPU [µs] array, file bytes)."""
     path = folder / "s.mcap"
     variant = VARIANTS.get(encoding)
@@ -112,6 +136,7 @@ def measure(robot, ctrl, items, rate_hz: float, encoding: str, folder: Path):
     cpu = np.empty(len(items))
     hook = np.empty(len(items))
     now = time.thread_time_ns
+    wait = _pace(rate_hz, paced)
     for k, (cmd, status, inputs) in enumerate(items):
         t0 = now()
         rec.on_tick(cmd, status, inputs)
@@ -122,12 +147,41 @@ def measure(robot, ctrl, items, rate_hz: float, encoding: str, folder: Path):
             rec._write_stats()
         t2 = now()
         cpu[k], hook[k] = (t2 - t0) / 1e3, (t1 - t0) / 1e3
+        wait()
     rec._closed = True
     rec._finish_file()
     return cpu, hook, path.stat().st_size
 
 
-def main(ticks: int = 5000, repeats: int = 3, variants: bool = False) -> None:
+def measure_process(robot, ctrl, items, rate_hz: float, folder: Path, paced=False):
+    """`measure` of `RecorderProcess`: (on_tick CPU [µs] array twice, file bytes). Unpaced,
+    the buffer holds every tick (the recorder process cannot keep up with ticks fed as fast
+    as this; it writes them all after)."""
+    path = folder / "s.mcap"
+    info = robot_info(robot, None, None)
+    rec = RecorderProcess(path, ctrl, info, clock=lambda: 0.0, queue_ticks=2 * len(items)).start()
+    time.sleep(3.0)  # the recorder process started (imports, robot), as live before ticks
+    cpu = np.empty(len(items))
+    now = time.thread_time_ns
+    wait = _pace(rate_hz, paced)
+    for k, (cmd, status, inputs) in enumerate(items):
+        t0 = now()
+        rec.on_tick(cmd, status, inputs)
+        cpu[k] = (now() - t0) / 1e3
+        wait()
+    rec.close(timeout_s=300)
+    if rec.dropped_ticks:
+        print(f"# recorder process: {rec.dropped_ticks} ticks dropped")
+    return cpu, cpu, path.stat().st_size
+
+
+def main(
+    ticks: int = 5000,
+    repeats: int = 3,
+    variants: bool = False,
+    process: bool = False,
+    paced: bool = False,
+) -> None:
     robot = load_robot()
     import mcap
 
@@ -136,7 +190,10 @@ def main(ticks: int = 5000, repeats: int = 3, variants: bool = False) -> None:
         f"mcap {getattr(mcap, '__version__', '?')}, load average at the start "
         f"{os.getloadavg()[0]:.1f}"
     )
-    print(f"# {ticks} ticks per session, {repeats} repeats; CPU per tick [µs] of the recorder")
+    print(
+        f"# {ticks} ticks per session, {repeats} repeats, "
+        f"{'paced at the rate' if paced else 'back to back'}; CPU per tick [µs] of the recorder"
+    )
     print(
         f"{'session':8} {'encoding':22} {'median':>7} {'p99':>7} {'mean':>7} "
         f"{'on_tick':>7} {'B/tick':>7} {'MB/h':>7}"
@@ -145,18 +202,23 @@ def main(ticks: int = 5000, repeats: int = 3, variants: bool = False) -> None:
         ctrl, items, rate = session(robot, ticks, moving)
         rows = {}
         for _ in range(repeats):  # interleaved: both encodings see the same neighbours
-            for encoding in ("json", "protobuf", *(VARIANTS if variants else ())):
+            extra = (*(VARIANTS if variants else ()), *(("process",) if process else ()))
+            for encoding in ("json", "protobuf", *extra):
                 with tempfile.TemporaryDirectory() as d:
+                    m = measure_process if encoding == "process" else measure
+                    args = () if encoding == "process" else (encoding,)
                     rows.setdefault(encoding, []).append(
-                        measure(robot, ctrl, items, rate, encoding, Path(d))
+                        m(robot, ctrl, items, rate, *args, Path(d), paced=paced)
                     )
         for encoding, runs in rows.items():
             cpu = np.concatenate([r[0] for r in runs])
             hook = np.concatenate([r[1] for r in runs])
             size = statistics.median(r[2] for r in runs)
-            label = {"json": "format 2 (JSON)", "protobuf": "format 4 (protobuf)"}.get(
-                encoding, encoding
-            )
+            label = {
+                "json": "format 2 (JSON)",
+                "protobuf": "format 4 (protobuf)",
+                "process": "format 4, rec. process",
+            }.get(encoding, encoding)
             per_tick = size / ticks
             print(
                 f"{'moving' if moving else 'at rest':8} {label:22} {np.median(cpu):7.1f} "
@@ -170,5 +232,7 @@ if __name__ == "__main__":
     parser.add_argument("--ticks", type=int, default=5000)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--variants", action="store_true", help="format 4 with parts undone")
+    parser.add_argument("--process", action="store_true", help="format 4, recorder process")
+    parser.add_argument("--paced", action="store_true", help="every row at the session's rate")
     a = parser.parse_args()
-    main(a.ticks, a.repeats, a.variants)
+    main(a.ticks, a.repeats, a.variants, a.process, a.paced)

@@ -72,24 +72,27 @@ def record_session(
     checker=None,
     environments_at: dict | None = None,
     compiled: bool = True,
+    recorder_cls=SessionRecorder,
     **rec_kw,
 ):
     """A loop with a simulated clock closing on the drive model, recorded to `path`.
 
     `after_tick(k, recorder)`, if given, is called after every tick k; `checker` is the
     controller's initial environment, `environments_at` {tick: checker or None} those
-    submitted to the loop before a tick; `compiled` the controller's tick."""
+    submitted to the loop before a tick; `compiled` the controller's tick; `recorder_cls`
+    `SessionRecorder` (blocking when its queue is full) or `RecorderProcess`."""
     config = ControllerConfig.from_robot(ROBOT)
     ctrl = Controller(ROBOT, config, HOME, checker=checker, compiled=compiled)
     clock = {"t": 0.0}
     loop = ControlLoop(ctrl, _Sink(), clock=lambda: clock["t"])
-    recorder = SessionRecorder(
+    if recorder_cls is SessionRecorder:
+        rec_kw["block_when_full"] = True
+    recorder = recorder_cls(
         path,
         ctrl,
         robot_info(ROBOT, None, None),
         source="test",
         clock=lambda: clock["t"],
-        block_when_full=True,
         **rec_kw,
     ).start()
     loop.add_tick_hook(recorder.on_tick)

@@ -228,3 +228,13 @@ def test_recording_caps_have_flags_defaults_and_must_be_consistent():
         load_settings(ControllerSettings, {"record_max_file_mib": 200, "record_max_total_mib": 100})
     with pytest.raises(InvalidInput, match="record_max_total_mib"):
         load_settings(ControllerSettings, {"record_max_total_mib": 0})
+
+
+def test_the_recorder_runs_in_its_own_process_unless_asked_in_process():
+    from cram_teleop.app.settings import ControllerSettings, add_controller_arguments
+
+    assert load_settings(ControllerSettings).record_process
+    p = argparse.ArgumentParser()
+    add_controller_arguments(p)
+    s = settings_from_args(ControllerSettings, p.parse_args(["--record-in-process"]))
+    assert not s.record_process and s.record

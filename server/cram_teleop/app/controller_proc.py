@@ -129,12 +129,16 @@ def prepare(settings: ControllerSettings) -> Prepared:
 
 
 def start_recorder(settings: ControllerSettings, controller: Controller):
-    """A started `SessionRecorder` writing a new file in `settings.data_dir`."""
+    """A started recorder writing a new file in `settings.data_dir`: a `RecorderProcess`
+    (the encoding and writing in a process of its own), or with `record_process` false a
+    `SessionRecorder` (in a writer thread of this process)."""
     from cram_teleop.adapters.recorder import MIB, SessionRecorder, new_session_path, robot_info
+    from cram_teleop.adapters.recorder_proc import RecorderProcess
 
     path = new_session_path(settings.data_dir)
     info = robot_info(controller.robot, settings.urdf, settings.ee_frame)
-    recorder = SessionRecorder(
+    cls = RecorderProcess if settings.record_process else SessionRecorder
+    recorder = cls(
         path,
         controller,
         info,
@@ -142,7 +146,11 @@ def start_recorder(settings: ControllerSettings, controller: Controller):
         max_file_bytes=round(settings.record_max_file_mib * MIB),
         max_total_bytes=round(settings.record_max_total_mib * MIB),
     )
-    log.info("recording the session to %s", path)
+    log.info(
+        "recording the session to %s (%s)",
+        path,
+        "in a recorder process" if settings.record_process else "in process",
+    )
     return recorder.start()
 
 

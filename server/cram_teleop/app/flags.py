@@ -97,6 +97,14 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
         help="do not record the session (default: one MCAP file per session in --data-dir)",
     )
     g.add_argument(
+        "--record-in-process",
+        dest="record_process",
+        action="store_false",
+        default=sup,
+        help="encode and write the recording in a writer thread of the controller process "
+        "(default: in a recorder process of its own, fed through a pipe)",
+    )
+    g.add_argument(
         "--data-dir", type=Path, default=sup, help="folder of the session recordings (data)"
     )
     g.add_argument(

@@ -439,6 +439,12 @@ class ControllerSettings(ZenohSettings):
     )
     record: bool = Field(True, description="record every tick to an MCAP file in data_dir")
     data_dir: Path = Field(Path("data"), description="folder of the session recordings")
+    record_process: bool = Field(
+        True,
+        description="encode and write the recording in a recorder process of its own (the "
+        "controller process only copies each tick's fields into a pipe); false: in a writer "
+        "thread of the controller process",
+    )
     record_max_file_mib: float = Field(
         100.0, gt=0.0, description="a recording goes on in a new file past this size [MiB]"
     )
