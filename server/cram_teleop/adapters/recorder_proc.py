@@ -296,12 +296,16 @@ class RecorderProcess:
             len(extra),
             len(st),
         )
-        parts = (head, cmd.position, cmd.velocity, m.position, extra, st) if m is not None else (
-            head,
-            cmd.position,
-            cmd.velocity,
-            extra,
-            st,
+        parts = (
+            (head, cmd.position, cmd.velocity, m.position, extra, st)
+            if m is not None
+            else (
+                head,
+                cmd.position,
+                cmd.velocity,
+                extra,
+                st,
+            )
         )
         frame = b"".join(parts)  # the arrays' raw doubles (C-contiguous float64)
         with self._lock:
