@@ -17,8 +17,9 @@ prediction" (a key tick every tick: the time and measured position as doubles, a
 wrote them; the command still only on status ticks).
 
 `--process` adds format 4 through `RecorderProcess` (the encoding and writing in a recorder
-process): the CPU per tick is `on_tick`'s alone (all that it costs the controller process:
-the frame, and every 10th tick the pipe write); no tick may be dropped (a line says so if
+process): the CPU per tick is `on_tick`'s (the queue) plus, every 20 ms of ticks, its sender
+thread's `drain` (frame the queued ticks, one pipe write): all it costs the controller
+process; no tick may be dropped (a line says so if
 any was). Its bytes are those of the recorder process's file. `--paced` feeds every row's
 ticks at the session's rate (time.sleep after each, as the loop does; the caches are then
 as cold as live), back to back without it.
@@ -154,25 +155,34 @@ def measure(robot, ctrl, items, rate_hz: float, encoding: str, folder: Path, pac
 
 
 def measure_process(robot, ctrl, items, rate_hz: float, folder: Path, paced=False):
-    """`measure` of `RecorderProcess`: (on_tick CPU [µs] array twice, file bytes). Unpaced,
-    the buffer holds every tick (the recorder process cannot keep up with ticks fed as fast
-    as this; it writes them all after)."""
+    """`measure` of `RecorderProcess`: (per-tick CPU [µs] array, on_tick CPU [µs] array, file
+    bytes). Its sender thread's work (`drain`: frame the queued ticks, write the pipe) is
+    done here every 10 ticks (20 ms at 500 Hz, as the thread wakes), its CPU counted in
+    that tick's. Unpaced, the queue holds every tick (the recorder process cannot keep up
+    with ticks fed as fast as this; it writes them all after)."""
     path = folder / "s.mcap"
     info = robot_info(robot, None, None)
-    rec = RecorderProcess(path, ctrl, info, clock=lambda: 0.0, queue_ticks=2 * len(items)).start()
+    rec = RecorderProcess(path, ctrl, info, clock=lambda: 0.0, queue_ticks=2 * len(items))
+    rec.start(thread=False)
     time.sleep(3.0)  # the recorder process started (imports, robot), as live before ticks
     cpu = np.empty(len(items))
+    hook = np.empty(len(items))
     now = time.thread_time_ns
     wait = _pace(rate_hz, paced)
+    every = max(1, round(0.02 * rate_hz))
     for k, (cmd, status, inputs) in enumerate(items):
         t0 = now()
         rec.on_tick(cmd, status, inputs)
-        cpu[k] = (now() - t0) / 1e3
+        t1 = now()
+        if (k + 1) % every == 0:
+            rec.drain()
+        t2 = now()
+        cpu[k], hook[k] = (t2 - t0) / 1e3, (t1 - t0) / 1e3
         wait()
     rec.close(timeout_s=300)
     if rec.dropped_ticks:
         print(f"# recorder process: {rec.dropped_ticks} ticks dropped")
-    return cpu, cpu, path.stat().st_size
+    return cpu, hook, path.stat().st_size
 
 
 def main(

@@ -119,13 +119,15 @@ CONTROLLER = textwrap.dedent(
                           flush_interval_s=0.05, clock=lambda: 0.0).start()
     print("RECORDER", rec.pid, flush=True)
     k = 0
+    told = False
     while True:  # until killed
         k += 1
         inputs = TickInputs(measured=MeasuredState(q0, k, k * 0.002))
         cmd, status = ctrl.tick(k * 0.002, inputs)
         rec.on_tick(cmd, status, inputs)
-        if k == 500:
+        if not told and rec.sent_ticks >= 500:  # framed and into the pipe
             print("SENT", rec.sent_ticks, flush=True)
+            told = True
         time.sleep(0.001)
     """
 )
@@ -178,10 +180,15 @@ def _controller():
 
 
 def _ticks(ctrl, rec, first: int, count: int) -> int:
+    """`count` ticks from `first`, the sender's work (`drain`) done here every 10 ticks and
+    at the end (the recorder started without its thread: deterministic)."""
     for k in range(first, first + count):
         inputs = TickInputs(measured=MeasuredState(HOME, k, k * 0.002))
         cmd, status = ctrl.tick(k * 0.002, inputs)
         rec.on_tick(cmd, status, inputs)
+        if k % 10 == 0:
+            rec.drain()
+    rec.drain()
     return first + count
 
 
@@ -205,13 +212,13 @@ def test_a_killed_recorder_process_leaves_the_controller_running(tmp_path):
     ctrl, _ = _controller()
     rec = RecorderProcess(
         path, ctrl, robot_info(ROBOT, None, None), clock=lambda: 0.0, flush_interval_s=0.05
-    ).start()
+    ).start(thread=False)
     k = _ticks(ctrl, rec, 1, 200)
     _wait_flushed(path, 200)
     os.kill(rec.pid, signal.SIGKILL)
     rec._proc.wait(10)
-    k = _ticks(ctrl, rec, k, 300)  # the first writes after the kill find the pipe broken
-    assert rec.dead
+    k = _ticks(ctrl, rec, k, 300)  # the first write after the kill finds the pipe broken
+    assert rec.dead and not rec._queue
     assert 0 < rec.dropped_ticks <= 300
     assert rec.sent_ticks + rec.dropped_ticks == k - 1
     t0 = time.monotonic()
@@ -223,25 +230,26 @@ def test_a_killed_recorder_process_leaves_the_controller_running(tmp_path):
 
 
 def test_a_stalled_recorder_process_makes_the_controller_drop_and_count(tmp_path):
-    """The recorder process stopped (SIGSTOP): frames fill the pipe and then `queue_ticks`
-    ticks' worth of the buffer; every tick beyond is dropped and counted, never waited for;
-    resumed, the file holds every tick sent and its final statistics the drops."""
+    """The recorder process stopped (SIGSTOP): frames fill the pipe and the buffer, then
+    `queue_ticks` ticks wait in the queue; every tick beyond is dropped and counted, never
+    waited for; resumed, the file holds every tick sent and its final statistics the drops."""
     path = tmp_path / "s.mcap"
     ctrl, _ = _controller()
     rec = RecorderProcess(
         path, ctrl, robot_info(ROBOT, None, None), clock=lambda: 0.0, queue_ticks=50
-    ).start()
+    ).start(thread=False)
     k = _ticks(ctrl, rec, 1, 20)
     _wait_flushed(path, 20)
     os.kill(rec.pid, signal.SIGSTOP)
     try:
-        k = _ticks(ctrl, rec, k, 6000)  # more than the pipe (1 MiB) and 50 ticks hold
+        k = _ticks(ctrl, rec, k, 6000)  # more than the pipe (1 MiB) and the buffer hold
         assert rec.dropped_ticks > 0 and not rec.dead
-        assert rec.sent_ticks + rec.dropped_ticks == k - 1
+        assert len(rec._queue) == 50  # the ticks the buffer left queued, up to queue_ticks
+        assert rec.sent_ticks + len(rec._queue) + rec.dropped_ticks == k - 1
     finally:
         os.kill(rec.pid, signal.SIGCONT)
-    deadline = time.monotonic() + 60  # the buffer drains as the ticks go on
-    while len(rec._out) > 0 and time.monotonic() < deadline:
+    deadline = time.monotonic() + 60  # the buffer drains into the pipe as the ticks go on
+    while (rec._out or rec._queue) and time.monotonic() < deadline:
         k = _ticks(ctrl, rec, k, 10)
         time.sleep(0.01)
     k = _ticks(ctrl, rec, k, 100)

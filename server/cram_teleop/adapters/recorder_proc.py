@@ -41,9 +41,12 @@ Ctrl-C or a supervisor's SIGTERM of the controller never cuts it off before the 
 
 from __future__ import annotations
 
+import collections
 import fcntl
+import functools
 import logging
 import marshal
+import operator
 import os
 import pickle
 import select
@@ -55,6 +58,7 @@ import threading
 import time
 from collections.abc import Callable
 from enum import Enum
+from itertools import chain, compress
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -63,23 +67,41 @@ import numpy as np
 from cram_teleop.adapters import recording_channels
 from cram_teleop.adapters.recording_format import floats
 
-__all__ = ["TICK_FRAME", "RecorderProcess", "main"]
+__all__ = ["BATCH_COLUMNS", "RecorderProcess", "main", "plain", "unplain"]
 
 log = logging.getLogger(__name__)
 
 FRAME = struct.Struct("<IB")
 """Every frame: the length of what follows the kind byte, and the kind."""
-TICK_FRAME = struct.Struct("<IBqdBBbBqdqqII")
-"""A tick frame's fixed part: FRAME, then tick, now, enabled, stop_latched, drive_alive (-1:
-None), has measured, seq, received_at, measured flags, dropped so far, bytes of the pickled
-inputs, bytes of the pickled status; then 8n bytes each of the command's position and
-velocity and (when present) the measured position, then the two pickles."""
-TICK_HEAD = TICK_FRAME.size - FRAME.size
-KIND_START, KIND_TICK, KIND_CONFIG, KIND_ENV, KIND_EVENT, KIND_END = b"sTcevz"
+BATCH_HEAD = struct.Struct("<Iq")
+"""A batch frame (`KIND_TICKS`), after FRAME: the number of ticks N and the ticks dropped so
+far; then `BATCH_COLUMNS` (N values each, little-endian), the command's position, its
+velocity and the measured position ((N, n) doubles each; zeros where no measured state),
+then each tick's marshalled motion inputs and status (of the lengths in the columns)."""
+BATCH_COLUMNS = (
+    ("tick", "<i8"),
+    ("now", "<f8"),
+    ("enabled", "?"),
+    ("stop_latched", "?"),
+    ("drive_alive", "i1"),  # -1: None
+    ("has_measured", "?"),
+    ("seq", "<i8"),
+    ("received_at", "<f8"),
+    ("measured_flags", "<i8"),
+    ("inputs_bytes", "<u4"),
+    ("status_bytes", "<u4"),
+)
+KIND_START, KIND_TICKS, KIND_CONFIG, KIND_ENV, KIND_EVENT, KIND_END = b"sBcevz"
 PIPE_BYTES = 1 << 20
 F_SETPIPE_SZ = 1031  # Linux
-DEFAULT_QUEUE_TICKS = 5000
-DEFAULT_WRITE_EVERY_TICKS = 10
+DEFAULT_QUEUE_TICKS = 5000  # 10 s at 500 Hz, as SessionRecorder's
+MAX_BATCH = 500
+"""Ticks in one batch frame at most."""
+SEND_WAIT_S = 0.02
+"""The sender thread frames the ticks queued meanwhile (10 at 500 Hz) every this long."""
+OUT_BYTES = 256 * 1024
+"""Framed bytes waiting for room in the pipe beyond which the sender leaves the ticks queued
+(where `queue_ticks` bounds them)."""
 _PICKLE = pickle.HIGHEST_PROTOCOL
 
 
@@ -93,10 +115,7 @@ class RecorderProcess:
         robot: `robot_info(...)` of the controller's robot; the recorder process loads the
             robot from it.
         source, notes, clock, clock_offset_s, status_every: as `SessionRecorder`'s.
-        queue_ticks: ticks' worth of frames held in this process beyond the pipe before
-            `on_tick` drops (and counts) them.
-        write_every_ticks: the buffer goes into the pipe every this many ticks (and at
-            every configuration, environment or transition).
+        queue_ticks: ticks the queue holds before `on_tick` drops (and counts) them.
         recorder_kw: the rest of `SessionRecorder`'s arguments (flush_interval_s,
             chunk_bytes, max_file_bytes, max_total_bytes, max_file_chunks), passed on.
         python: the interpreter of the recorder process.
@@ -111,7 +130,6 @@ class RecorderProcess:
         source: str = "controller",
         notes: dict | None = None,
         queue_ticks: int = DEFAULT_QUEUE_TICKS,
-        write_every_ticks: int = DEFAULT_WRITE_EVERY_TICKS,
         clock: Callable[[], float] = time.monotonic,
         clock_offset_s: float | None = None,
         status_every: int | None = None,
@@ -120,8 +138,8 @@ class RecorderProcess:
     ) -> None:
         from cram_teleop.adapters.recorder import DEFAULT_STATUS_EVERY
 
-        if queue_ticks < 1 or write_every_ticks < 1:
-            raise ValueError("queue_ticks and write_every_ticks must be positive")
+        if queue_ticks < 1:
+            raise ValueError("queue_ticks must be positive")
         self.path = Path(path)
         self._controller = controller
         self._robot = robot
@@ -134,29 +152,36 @@ class RecorderProcess:
         self._every = int(status_every or DEFAULT_STATUS_EVERY)
         self._recorder_kw = recorder_kw
         self._python = python
-        n = len(controller.q)
-        self._n = n
-        self._bound = int(queue_ticks) * (TICK_FRAME.size + 24 * n)
-        self._write_every = int(write_every_ticks)
+        self._n = len(controller.q)
+        self._max = int(queue_ticks)
+        self._queue: collections.deque = collections.deque()
         self._out = bytearray()
-        self._lock = threading.Lock()
         self._fd: int | None = None
         self._proc: subprocess.Popen | None = None
-        self._since_write = 0
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
         self._prev_key = None
         self._config_version = 0
         self._environment_version = 0
         self._closed = False
         self.dead = False
         """The recorder process is gone (the pipe broke): every tick since is dropped."""
-        self.dropped_ticks = 0
-        """Ticks `on_tick` did not send (the buffer was full, or the recorder process gone)."""
+        self._dropped_hook = 0  # the loop thread's count (the queue full)
+        self._dropped_sender = 0  # the sender's (the ticks queued when the pipe broke)
         self.sent_ticks = 0
+        """Ticks framed for the pipe (the sender thread)."""
+        self.queue_high_water = 0
+
+    @property
+    def dropped_ticks(self) -> int:
+        """Ticks not recorded: the queue was full, or the recorder process gone."""
+        return self._dropped_hook + self._dropped_sender
 
     # --- lifetime ----------------------------------------------------------------------
 
-    def start(self) -> RecorderProcess:
-        """Spawn the recorder process and send it the session's start."""
+    def start(self, thread: bool = True) -> RecorderProcess:
+        """Spawn the recorder process, send it the session's start, start the sender
+        thread (`thread` False: none; the caller calls `drain`, as a benchmark does)."""
         if self._proc is not None:
             raise RuntimeError("the recorder is already started")
         r, w = os.pipe2(os.O_CLOEXEC)
@@ -179,7 +204,6 @@ class RecorderProcess:
         os.set_blocking(w, False)
         self._fd = w
         ctrl = self._controller
-        env_in_force = ctrl.environment
         start = {
             "path": str(self.path),
             "robot": self._robot,
@@ -191,12 +215,18 @@ class RecorderProcess:
             "recorder_kw": self._recorder_kw,
             "config": ctrl.config,
             "q": floats(ctrl.q),
-            "environment": _env(env_in_force),
+            "environment": _env(ctrl.environment),
             "enable_on_connect": bool(ctrl.enable_on_connect),
             "started_stopped": bool(ctrl.started_stopped),
             "tick_implementation": ctrl.tick_implementation,
         }
-        self._frame(KIND_START, pickle.dumps(start, _PICKLE))
+        self._out += _frame(KIND_START, pickle.dumps(start, _PICKLE))
+        self._write()
+        if thread:
+            self._thread = threading.Thread(
+                target=self._run, name="cram-recorder-feed", daemon=True
+            )
+            self._thread.start()
         return self
 
     @property
@@ -205,22 +235,30 @@ class RecorderProcess:
         return None if self._proc is None else self._proc.pid
 
     def close(self, timeout_s: float = 30.0) -> None:
-        """Send what is left and the end; wait (at most `timeout_s`) for the recorder process
-        to write it, the summary, and exit."""
+        """Send what is queued and the end; wait (at most `timeout_s`) for the recorder
+        process to write it, the summary, and exit."""
         if self._closed or self._proc is None:
             self._closed = True
             return
         self._closed = True
         deadline = time.monotonic() + timeout_s
-        with self._lock:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+        while not self.dead and (self._queue or self._out):
+            self.drain()
+            left = deadline - time.monotonic()
+            if self._out and (left <= 0 or not select.select([], [self._fd], [], left)[1]):
+                log.error("the recorder process took no more frames in %.0f s", timeout_s)
+                break
+        if not self.dead:
             self._out += _frame(KIND_END, pickle.dumps({"dropped": self.dropped_ticks}))
             while self._out and not self.dead:
                 left = deadline - time.monotonic()
                 if left <= 0 or not select.select([], [self._fd], [], left)[1]:
-                    log.error("the recorder process took no more frames in %.0f s", timeout_s)
                     break
-                self._send_locked()
-            os.close(self._fd)
+                self._write()
+        os.close(self._fd)
         if self.dropped_ticks:
             log.warning("recording: %d ticks dropped", self.dropped_ticks)
         try:
@@ -237,98 +275,147 @@ class RecorderProcess:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    # --- the loop thread ---------------------------------------------------------------
+    # --- the loop thread: queue only ---------------------------------------------------
 
     def on_tick(self, cmd, status, inputs) -> None:
-        """Tick hook (loop thread): one frame of this tick's raw fields; never blocks."""
+        """Tick hook (loop thread): queue this tick (as `SessionRecorder.on_tick`); never
+        blocks."""
         if self._closed:
             return
+        q = self._queue
         if status.config_version != self._config_version:  # never dropped: replay needs it
             self._config_version = status.config_version
-            msg = (status.tick, status.time, status.config_version, self._controller.config)
-            self._frame(KIND_CONFIG, pickle.dumps(msg, _PICKLE))
+            q.append((KIND_CONFIG, status, self._controller.config))
         if status.environment_version != self._environment_version:  # never dropped either
-            self._environment_version = v = status.environment_version
-            msg = (status.tick, status.time, v, _env(self._controller.environment))
-            self._frame(KIND_ENV, pickle.dumps(msg, _PICKLE))
-        if self.dead or len(self._out) > self._bound:
-            self.dropped_ticks += 1
-            if not self.dead:  # the buffer still drains into the pipe as the ticks go on
-                with self._lock:
-                    self._since_write += 1
-                    if self._since_write >= self._write_every:
-                        self._send_locked()
+            self._environment_version = status.environment_version
+            q.append((KIND_ENV, status, self._controller.environment))
+        if len(q) >= self._max or self.dead:
+            self._dropped_hook += 1
             return
-        k = status.tick
-        key = recording_channels.status_change_key(status)
-        due = key != self._prev_key or k % self._every == 0  # what the writer keeps
-        self._prev_key = key
-        st = _dumps(status.__dict__.copy()) if due else b""
-        if (
-            inputs.target is None
-            and inputs.twist is None
-            and inputs.joint_jog is None
-            and not inputs.events
-            and inputs.drive_fault is None
-        ):
-            extra = b""
-        else:
-            extra = _dumps(
-                (inputs.target, inputs.twist, inputs.joint_jog, inputs.events, inputs.drive_fault)
-            )
-        m = inputs.measured
-        alive = inputs.drive_alive
-        n8 = 8 * self._n
-        size = TICK_HEAD + (3 if m is not None else 2) * n8 + len(extra) + len(st)
-        head = TICK_FRAME.pack(
-            size,
-            KIND_TICK,
-            k,
-            status.time,
-            cmd.enabled,
-            cmd.stop_latched,
-            -1 if alive is None else alive,
-            m is not None,
-            0 if m is None else m.seq,
-            0.0 if m is None else m.received_at,
-            0 if m is None else m.flags,
-            self.dropped_ticks,
-            len(extra),
-            len(st),
-        )
-        parts = (
-            (head, cmd.position, cmd.velocity, m.position, extra, st)
-            if m is not None
-            else (
-                head,
-                cmd.position,
-                cmd.velocity,
-                extra,
-                st,
-            )
-        )
-        frame = b"".join(parts)  # the arrays' raw doubles (C-contiguous float64)
-        with self._lock:
-            self._out += frame
-            self.sent_ticks += 1
-            self._since_write += 1
-            if self._since_write >= self._write_every:
-                self._send_locked()
+        q.append((cmd, status, inputs))
 
     def on_transition(self, transition) -> None:
-        """Transition sink: a frame of its own, sent now; never dropped."""
+        """Transition sink: queued; never dropped."""
         if not self._closed:
-            self._frame(KIND_EVENT, pickle.dumps(transition, _PICKLE))
+            self._queue.append((KIND_EVENT, transition))
 
-    def _frame(self, kind: int, body: bytes) -> None:
-        with self._lock:
-            self._out += _frame(kind, body)
-            self._send_locked()
+    # --- the sender thread -------------------------------------------------------------
 
-    def _send_locked(self) -> None:
-        """Write what the pipe takes of the buffer (non-blocking; the lock held)."""
-        self._since_write = 0
-        if self.dead or self._fd is None or not self._out:
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            time.sleep(SEND_WAIT_S)
+            try:
+                self.drain()
+            except Exception:  # never let a bad tick stop the recording
+                log.exception("framing a recorded tick failed")
+
+    def drain(self) -> None:
+        """Frame the queued items (those the buffer takes: `OUT_BYTES`; the ticks between two
+        rare items in one batch frame) and write what the pipe takes (non-blocking)."""
+        q = self._queue
+        if len(q) > self.queue_high_water:
+            self.queue_high_water = len(q)
+        if self.dead:
+            self._discard()
+            return
+        out = self._out
+        batch: list[tuple] = []
+        while q and len(out) < OUT_BYTES:
+            item = q.popleft()
+            if type(item[0]) is int:
+                if batch:
+                    out += self._batch(batch)
+                    batch = []
+                out += self._rare(item)
+                continue
+            batch.append(item)
+            if len(batch) >= MAX_BATCH:
+                out += self._batch(batch)
+                batch = []
+        if batch:
+            out += self._batch(batch)
+        self._write()
+
+    def _batch(self, batch: list[tuple]) -> bytes:
+        """One frame of these ticks: their fields gathered column by column with C-level
+        maps and `struct` (no NumPy call, no Python bytecode per tick but where a tick has
+        motion inputs or a status: a NumPy call costs more here than a tick's bytecode)."""
+        cmds, statuses, inputs = zip(*batch, strict=True)
+        count = len(batch)
+        ticks = list(map(_TICK, statuses))
+        keys = list(map(_change_key, statuses))
+        changed = map(operator.ne, keys, [self._prev_key, *keys[:-1]])
+        self._prev_key = keys[-1]
+        on_every = map(_ZERO.__eq__, map(self._every.__rmod__, ticks))
+        due = list(map(operator.or_, changed, on_every))  # what the writer keeps a status of
+        extras = list(map(_EXTRAS, inputs))
+        # none (events as the loop's list or a tuple), or something to send
+        has_extra = list(
+            map(operator.and_, map(_NO_EXTRAS.__ne__, extras), map(_NO_EXTRAS_L.__ne__, extras))
+        )
+        measured = list(map(_MEASURED, inputs))
+        if not all(measured):  # None before the first drive state (a state is truthy)
+            have = [m is not None for m in measured]
+            zero = _MeasuredZero(np.zeros(self._n))
+            measured = [m if h else zero for m, h in zip(measured, have, strict=True)]
+        else:
+            have = (True,) * count
+        in_len = [0] * count
+        st_len = [0] * count
+        blobs = []
+        for i in compress(range(count), map(operator.or_, due, has_extra)):
+            if has_extra[i]:
+                b = _dumps(extras[i])
+                in_len[i] = len(b)
+                blobs.append(b)
+            if due[i]:
+                b = _dumps(statuses[i].__dict__.copy())
+                st_len[i] = len(b)
+                blobs.append(b)
+        parts = [
+            _batch_struct(count).pack(
+                count,
+                self.dropped_ticks,
+                *chain(
+                    ticks,
+                    map(_TIME, statuses),
+                    map(_ENABLED, cmds),
+                    map(_STOP, cmds),
+                    map(_ALIVE.__getitem__, map(_DRIVE, inputs)),
+                    have,
+                    map(_SEQ, measured),
+                    map(_RECEIVED, measured),
+                    map(_FLAGS, measured),
+                    in_len,
+                    st_len,
+                ),
+            )
+        ]
+        block = count * self._n * 8
+        for arrays in (map(_POSITION, cmds), map(_VELOCITY, cmds), map(_POSITION, measured)):
+            arrays = list(arrays)
+            raw = b"".join(arrays)  # their buffers: C-contiguous float64 (n,), as the loop's
+            if len(raw) != block:  # another dtype or layout: converted
+                raw = np.array(arrays, np.float64).tobytes()
+            parts.append(raw)
+        parts += blobs
+        self.sent_ticks += count
+        return _frame(KIND_TICKS, b"".join(parts))
+
+    def _rare(self, item: tuple) -> bytes:
+        kind = item[0]
+        if kind == KIND_EVENT:
+            return _frame(kind, pickle.dumps(item[1], _PICKLE))
+        status = item[1]
+        if kind == KIND_CONFIG:
+            msg = (status.tick, status.time, status.config_version, item[2])
+        else:
+            msg = (status.tick, status.time, status.environment_version, _env(item[2]))
+        return _frame(kind, pickle.dumps(msg, _PICKLE))
+
+    def _write(self) -> None:
+        """Write what the pipe takes of the buffer (non-blocking)."""
+        if self.dead or not self._out:
             return
         try:
             n = os.write(self._fd, self._out)
@@ -338,8 +425,16 @@ class RecorderProcess:
             self.dead = True
             self._out.clear()
             log.error("the recorder process is gone (%s): ticks are dropped from now on", exc)
+            self._discard()
             return
         del self._out[:n]
+
+    def _discard(self) -> None:
+        """The recorder process gone: the queued ticks are dropped (counted)."""
+        q = self._queue
+        while q:
+            if type(q.popleft()[0]) is not int:
+                self._dropped_sender += 1
 
 
 # The status and the motion inputs as plain values for `marshal` (which takes only ints,
@@ -376,31 +471,65 @@ def _class(name: str) -> type:
         return obj
 
 
+def _array(v: np.ndarray) -> list:
+    if v.dtype.hasobject:
+        return ["p", pickle.dumps(v, _PICKLE)]
+    return ["a", v.tobytes(), v.dtype.str, v.shape]
+
+
+def _enum(v: Enum) -> list:
+    return ["e", _name(type(v)), v._value_]
+
+
+def _plain_dict(d: dict) -> dict:
+    return {k: v if type(v) in _PLAIN else plain(v) for k, v in d.items()}
+
+
+def _plain_items(v) -> list:
+    return [x if type(x) in _PLAIN else plain(x) for x in v]
+
+
+def _handler(t: type):
+    """How `plain` converts a value of type `t` (chosen once per type)."""
+    if t is np.ndarray:
+        return _array
+    if issubclass(t, Enum):
+        return _enum
+    if t is tuple:
+        return lambda v: ["t", _plain_items(v)]
+    if t is list:
+        return lambda v: ["l", _plain_items(v)]
+    if t is dict:
+        return lambda v: ["d", _plain_dict(v)]
+    if issubclass(t, tuple) and hasattr(t, "_fields"):  # a NamedTuple
+        return lambda v: ["n", _name(type(v)), _plain_items(v)]
+    if issubclass(t, np.generic):
+        return lambda v: ["g", v.dtype.str, v.tobytes()]
+    slots = getattr(t, "__slots__", None)
+    if slots is not None and "__dict__" not in dir(t):
+        return lambda v: ["s", _name(type(v)), {k: plain(getattr(v, k)) for k in slots}]
+    if hasattr(t, "__dict__") and not isinstance(t.__dict__.get("__dict__"), type(None)):
+        return lambda v: (
+            ["o", _name(type(v)), _plain_dict(v.__dict__)]
+            if hasattr(v, "__dict__")
+            else ["p", pickle.dumps(v, _PICKLE)]
+        )
+    return lambda v: ["p", pickle.dumps(v, _PICKLE)]
+
+
+_handlers: dict[type, Callable] = {}
+
+
 def plain(v):
     """`v` as plain values (`unplain` is its inverse, bit for bit)."""
     t = type(v)
     if t in _PLAIN:
         return v
-    if t is np.ndarray and not v.dtype.hasobject:
-        return ["a", v.tobytes(), v.dtype.str, v.shape]
-    if isinstance(v, Enum):
-        return ["e", _name(t), v._value_]
-    if t is tuple:
-        return ["t", [plain(x) for x in v]]
-    if t is list:
-        return ["l", [plain(x) for x in v]]
-    if t is dict:
-        return ["d", {k: plain(x) for k, x in v.items()}]
-    if isinstance(v, tuple) and hasattr(t, "_fields"):  # a NamedTuple
-        return ["n", _name(t), [plain(x) for x in v]]
-    if isinstance(v, np.generic):
-        return ["g", v.dtype.str, v.tobytes()]
-    slots = getattr(t, "__slots__", None)
-    if slots is not None and not hasattr(v, "__dict__"):
-        return ["s", _name(t), {k: plain(getattr(v, k)) for k in slots}]
-    if hasattr(v, "__dict__"):  # dataclasses (frozen too): their instance dict
-        return ["o", _name(t), {k: plain(x) for k, x in v.__dict__.items()}]
-    return ["p", pickle.dumps(v, _PICKLE)]
+    try:
+        h = _handlers[t]
+    except KeyError:
+        h = _handlers[t] = _handler(t)
+    return h(v)
 
 
 def unplain(v):
@@ -436,6 +565,43 @@ def _dumps(obj) -> bytes:
 
 def _loads(data: bytes):
     return unplain(marshal.loads(data))
+
+
+_TICK = operator.attrgetter("tick")
+_TIME = operator.attrgetter("time")
+_ENABLED = operator.attrgetter("enabled")
+_STOP = operator.attrgetter("stop_latched")
+_POSITION = operator.attrgetter("position")
+_VELOCITY = operator.attrgetter("velocity")
+_DRIVE = operator.attrgetter("drive_alive")
+_MEASURED = operator.attrgetter("measured")
+_SEQ = operator.attrgetter("seq")
+_RECEIVED = operator.attrgetter("received_at")
+_FLAGS = operator.attrgetter("flags")
+_EXTRAS = operator.attrgetter("target", "twist", "joint_jog", "events", "drive_fault")
+_NO_EXTRAS = (None, None, None, (), None)
+_NO_EXTRAS_L = (None, None, None, [], None)
+_ALIVE = {None: -1, False: 0, True: 1}
+_ZERO = 0
+_change_key = recording_channels.status_change_key
+
+
+@functools.lru_cache(maxsize=MAX_BATCH)
+def _batch_struct(count: int) -> struct.Struct:
+    """BATCH_HEAD and the columns of `count` ticks, one `struct` (one call per batch)."""
+    codes = {"<i8": "q", "<f8": "d", "?": "?", "i1": "b", "<u4": "I"}
+    return struct.Struct(
+        BATCH_HEAD.format + "".join(f"{count}{codes[dt]}" for _, dt in BATCH_COLUMNS)
+    )
+
+
+class _MeasuredZero:
+    """A tick without a measured state, in the columns."""
+
+    seq, received_at, flags = 0, 0.0, 0
+
+    def __init__(self, position: np.ndarray) -> None:
+        self.position = position
 
 
 def _frame(kind: int, body: bytes) -> bytes:
@@ -551,39 +717,59 @@ def main(argv: list[str] | None = None) -> int:
             body = _read_exact(f, size)
             if body is None:
                 break  # a frame cut by the controller's death
-            if kind == KIND_TICK:
-                (k, t, en, stop, alive, has_m, seq, at, mflags, dropped, ne, ns) = (
-                    TICK_FRAME.unpack_from(head + body)[2:]
-                )
-                o = TICK_HEAD
-                pos = np.frombuffer(body, f64, n, o)
-                vel = np.frombuffer(body, f64, n, o + n8)
-                o += 2 * n8
-                measured = None
-                if has_m:
-                    measured = MeasuredState(np.frombuffer(body, f64, n, o), seq, at, mflags)
-                    o += n8
-                kw = {}
-                if ne:
-                    target, twist, jog, events, fault = _loads(body[o : o + ne])
-                    kw = dict(
-                        target=target, twist=twist, joint_jog=jog, events=events, drive_fault=fault
-                    )
-                    o += ne
-                if ns:
-                    status = object.__new__(Status)
-                    status.__dict__.update(_loads(body[o : o + ns]))
-                else:
-                    status = _Light(k, t)
-                inputs = TickInputs(
-                    measured=measured, drive_alive=None if alive < 0 else bool(alive), **kw
-                )
+            if kind == KIND_TICKS:
+                count, dropped = BATCH_HEAD.unpack_from(body)
+                o = BATCH_HEAD.size
+                col = {}
+                for name, dt in BATCH_COLUMNS:
+                    col[name] = np.frombuffer(body, dt, count, o).tolist()
+                    o += count * np.dtype(dt).itemsize
+                arrays = []
+                for _ in range(3):  # position, velocity, measured position
+                    a = np.frombuffer(body, f64, count * n, o).reshape(count, n)
+                    arrays.append(a)
+                    o += count * n8
+                pos, vel, meas = arrays
                 rec.dropped_ticks = dropped
-                while len(q) >= cap:
-                    time.sleep(0.005)
-                q.append(("tick", Command.of(pos, vel, bool(en), bool(stop)), status, inputs))
-                if len(q) > rec.queue_high_water:
-                    rec.queue_high_water = len(q)
+                for i in range(count):
+                    k, t = col["tick"][i], col["now"][i]
+                    measured = None
+                    if col["has_measured"][i]:
+                        measured = MeasuredState(
+                            meas[i],
+                            col["seq"][i],
+                            col["received_at"][i],
+                            col["measured_flags"][i],
+                        )
+                    kw = {}
+                    if ne := col["inputs_bytes"][i]:
+                        target, twist, jog, events, fault = _loads(body[o : o + ne])
+                        kw = dict(
+                            target=target,
+                            twist=twist,
+                            joint_jog=jog,
+                            events=events,
+                            drive_fault=fault,
+                        )
+                        o += ne
+                    if ns := col["status_bytes"][i]:
+                        status = object.__new__(Status)
+                        status.__dict__.update(_loads(body[o : o + ns]))
+                        o += ns
+                    else:
+                        status = _Light(k, t)
+                    alive = col["drive_alive"][i]
+                    inputs = TickInputs(
+                        measured=measured, drive_alive=None if alive < 0 else bool(alive), **kw
+                    )
+                    cmd = Command.of(
+                        pos[i], vel[i], bool(col["enabled"][i]), bool(col["stop_latched"][i])
+                    )
+                    while len(q) >= cap:
+                        time.sleep(0.005)
+                    q.append(("tick", cmd, status, inputs))
+                    if len(q) > rec.queue_high_water:
+                        rec.queue_high_water = len(q)
             elif kind == KIND_CONFIG:
                 k, t, version, config = pickle.loads(body)
                 q.append(("config", _Light(k, t, config_version=version), config))
