@@ -1,42 +1,46 @@
-"""Session recording in a process of its own: the controller process only copies each tick's
-raw fields into a pipe; a recorder process encodes and writes the MCAP file.
+"""Session recording in a process of its own: the controller process only hands each tick's
+raw fields to a pipe; a recorder process encodes and writes the MCAP file.
 
 `SessionRecorder` (format 4) costs the controller process 27-56 µs of CPU per tick in its
 writer thread (protobuf, the status, ``/tf``, MCAP records, zstd), over issue 15's 20 µs.
 `RecorderProcess` has the same interface (`start`, `on_tick`, `on_transition`, `close`,
-`dropped_ticks`) and does, in the loop thread, only this: one frame of bytes per tick
-(`TICK_FRAME`: tick, time, the command's flags, the measured state's scalars, then the
-command's position and velocity and the measured position as their raw doubles), appended to
-a buffer that goes into a non-blocking pipe every `write_every_ticks` ticks. The rarer
-parts are pickled into the same frame: the motion inputs and events of a tick that has any,
-and the whole `Status` on the ticks whose status the file keeps (every `status_every` ticks
-and at every change of `recording_channels.status_change_key`: decided here, as the writer
-does; its measures go as the `DeferredMeasures` the controller made, computed over there).
-Configurations, environments and safety transitions go as frames of their own.
+`dropped_ticks`) and the same bounded queue: `on_tick`, in the loop thread, appends the tick's
+(immutable) command, status and inputs to it, or drops and counts the tick when it holds
+`queue_ticks`. A sender thread wakes every `SEND_WAIT_S` and turns the ticks queued meanwhile
+into one batch frame (`KIND_TICKS`: `BATCH_COLUMNS` of their scalars, gathered with C-level
+maps into one `struct`; the command's position and velocity and the measured position as
+their raw doubles; the motion inputs of a tick that has any and the whole `Status` of the
+ticks whose status the file keeps, every `status_every` ticks and at every change of
+`recording_channels.status_change_key`, decided here as the writer does, as `marshal`led
+`plain` values; its measures as the `DeferredMeasures` the controller made, computed over
+there), and writes it into a non-blocking pipe. Configurations, environments and safety
+transitions go as frames of their own, in queue order.
 
 The recorder process (`python -m cram_teleop.adapters.recorder_proc FD`, spawned by `start`)
 rebuilds each tick's `Command`, `TickInputs` and `Status` (a stand-in with the tick and time
 where the file keeps no status) from the frames, bit for bit, and hands them to a
 `SessionRecorder` of its own: the same encoder, so the files are those format 4 writes and
-replay stays bit-exact. It loads the robot from `robot_info` (for ``/tf``) as replay does.
+replay stays bit-exact. It loads the robot from `robot_info` (for ``/tf``) as replay does; a
+full file goes on in the next at a tick with a status (the first of a file has one).
 
 Failures:
 
 - the controller process dies (SIGKILL included): the pipe reaches its end; the recorder
-  process writes what it has, the summary, and exits (what a SIGKILL loses is at most the
-  frames not yet in the pipe: `write_every_ticks` ticks);
-- the recorder process dies: the pipe breaks; `on_tick` logs it once and counts every tick
-  from then on as dropped (the file is readable up to its last flush, as when the writer
-  thread is killed with its process);
+  process writes what it has, the summary, and exits (what a SIGKILL loses is the ticks not
+  yet framed: at most `SEND_WAIT_S` of them);
+- the recorder process dies: the pipe breaks; the sender logs it once, drops the queued ticks
+  and `on_tick` every tick from then on, counted (the file is readable up to its last flush,
+  as when the writer thread is killed with its process);
 - the recorder process is slow or not yet started: frames wait in the pipe (1 MiB where the
-  system allows) and then in the buffer, up to `queue_ticks` ticks' worth of bytes; beyond
-  that ticks are dropped and counted (configurations, environments and transitions never
-  are), and the count goes to the recorder process with every frame, so its
-  ``/cram/recorder`` messages report them as `SessionRecorder`'s do.
+  system allows), then `OUT_BYTES` of them in this process, then the ticks stay queued, and
+  beyond `queue_ticks` they are dropped and counted (configurations, environments and
+  transitions never are); the count goes with every batch, so the recorder process's
+  ``/cram/recorder`` messages report it as `SessionRecorder`'s do.
 
-Never blocking the loop: every write is non-blocking; `close` alone waits (a bounded time).
-The recorder process ignores SIGINT and SIGTERM: it ends when the pipe ends, so a terminal's
-Ctrl-C or a supervisor's SIGTERM of the controller never cuts it off before the last ticks.
+Never blocking the loop: the hook only queues and every write is non-blocking; `close` alone
+waits (a bounded time). The recorder process ignores SIGINT and SIGTERM: it ends when the
+pipe ends, so a terminal's Ctrl-C or a supervisor's SIGTERM of the controller never cuts it
+off before the last ticks.
 """
 
 from __future__ import annotations
