@@ -287,3 +287,30 @@ def test_plain_values_come_back_as_the_same_objects():
     for v in values:
         back = unplain(marshal.loads(marshal.dumps(plain(v))))
         assert pickle.dumps(back, 4) == pickle.dumps(v, 4)
+
+
+def test_the_controller_records_through_a_recorder_process_unless_asked_in_process(tmp_path):
+    """`controller_proc.start_recorder`: a `RecorderProcess` by default, the writer thread's
+    `SessionRecorder` with `record_process` false; each writes a whole file."""
+    from cram_teleop.app.controller_proc import start_recorder
+    from cram_teleop.app.settings import ControllerSettings, load_settings
+
+    for in_process, cls in ((False, RecorderProcess), (True, SessionRecorder)):
+        folder = tmp_path / str(in_process)
+        values = {"data_dir": str(folder), "record_process": not in_process}
+        settings = load_settings(ControllerSettings, values)
+        ctrl, _ = _controller()
+        rec = start_recorder(settings, ctrl)
+        assert type(rec) is cls
+        _ticks_with(ctrl, rec, 50)
+        rec.close()
+        (path,) = folder.glob("session-*.mcap")
+        got = read_recording(path)
+        assert not got.truncated and [t.tick for t in got.ticks] == list(range(1, 51))
+
+
+def _ticks_with(ctrl, rec, count: int) -> None:
+    for k in range(1, count + 1):
+        inputs = TickInputs(measured=MeasuredState(HOME, k, k * 0.002))
+        cmd, status = ctrl.tick(k * 0.002, inputs)
+        rec.on_tick(cmd, status, inputs)

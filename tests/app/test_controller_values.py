@@ -34,6 +34,7 @@ def test_every_controller_setting_reaches_the_controller_through_its_environment
         ee_angular_speed_cap=0.5,
         initial_q="straight",
         record=False,
+        record_process=False,
         record_max_file_mib=10.0,
         record_max_total_mib=20.0,
         log_level="DEBUG",
