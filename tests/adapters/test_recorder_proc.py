@@ -291,7 +291,8 @@ def test_plain_values_come_back_as_the_same_objects():
 
 def test_the_controller_records_through_a_recorder_process_unless_asked_in_process(tmp_path):
     """`controller_proc.start_recorder`: a `RecorderProcess` by default, the writer thread's
-    `SessionRecorder` with `record_process` false; each writes a whole file."""
+    `SessionRecorder` with `record_process` false; each has the file's start written when it
+    returns (the restart test counts the files), and writes a whole file."""
     from cram_teleop.app.controller_proc import start_recorder
     from cram_teleop.app.settings import ControllerSettings, load_settings
 
@@ -302,6 +303,8 @@ def test_the_controller_records_through_a_recorder_process_unless_asked_in_proce
         ctrl, _ = _controller()
         rec = start_recorder(settings, ctrl)
         assert type(rec) is cls
+        (path,) = folder.glob("session-*.mcap")  # started: the file's start is written
+        assert read_recording(path).session["format_version"] == 4
         _ticks_with(ctrl, rec, 50)
         rec.close()
         (path,) = folder.glob("session-*.mcap")

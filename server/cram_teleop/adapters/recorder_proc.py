@@ -183,11 +183,14 @@ class RecorderProcess:
 
     # --- lifetime ----------------------------------------------------------------------
 
-    def start(self, thread: bool = True) -> RecorderProcess:
-        """Spawn the recorder process, send it the session's start, start the sender
-        thread (`thread` False: none; the caller calls `drain`, as a benchmark does)."""
+    def start(self, thread: bool = True, ready_timeout_s: float = 120.0) -> RecorderProcess:
+        """Spawn the recorder process, send it the session's start, wait until it has
+        written the file's start (as `SessionRecorder.start` returns with it written; at
+        most `ready_timeout_s`, then the frames wait in the pipe), start the sender thread
+        (`thread` False: none; the caller calls `drain`, as a benchmark does)."""
         if self._proc is not None:
             raise RuntimeError("the recorder is already started")
+        ready_r, ready_w = os.pipe2(os.O_CLOEXEC)
         r, w = os.pipe2(os.O_CLOEXEC)
         try:
             fcntl.fcntl(w, F_SETPIPE_SZ, PIPE_BYTES)
@@ -198,13 +201,14 @@ class RecorderProcess:
         env["PYTHONPATH"] = os.pathsep.join(p for p in (here, env.get("PYTHONPATH")) if p)
         try:
             self._proc = subprocess.Popen(
-                [self._python, "-m", "cram_teleop.adapters.recorder_proc", str(r)],
-                pass_fds=(r,),
+                [self._python, "-m", "cram_teleop.adapters.recorder_proc", str(r), str(ready_w)],
+                pass_fds=(r, ready_w),
                 env=env,
                 stdin=subprocess.DEVNULL,
             )
         finally:
             os.close(r)
+            os.close(ready_w)
         os.set_blocking(w, False)
         self._fd = w
         ctrl = self._controller
@@ -226,6 +230,13 @@ class RecorderProcess:
         }
         self._out += _frame(KIND_START, pickle.dumps(start, _PICKLE))
         self._write()
+        try:
+            if not select.select([ready_r], [], [], ready_timeout_s)[0]:
+                log.warning("the recorder process is not ready after %.0f s", ready_timeout_s)
+            elif not os.read(ready_r, 1):
+                log.error("the recorder process ended before the file was open")
+        finally:
+            os.close(ready_r)
         if thread:
             self._thread = threading.Thread(
                 target=self._run, name="cram-recorder-feed", daemon=True
@@ -665,7 +676,8 @@ def _read_exact(f, n: int) -> bytes | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The recorder process: frames from the pipe `argv[0]` (a file descriptor) to a file."""
+    """The recorder process: frames from the pipe `argv[0]` (a file descriptor) to a file;
+    one byte to `argv[1]` (a file descriptor) once the file's start is written."""
     argv = sys.argv[1:] if argv is None else argv
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # it ends with the pipe
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
@@ -708,6 +720,9 @@ def main(argv: list[str] | None = None) -> int:
         status_every=s["status_every"],
         **s["recorder_kw"],
     ).start()
+    if len(argv) > 1:  # the file is open, its start written: the controller goes on
+        os.write(int(argv[1]), b"r")
+        os.close(int(argv[1]))
     q = rec._queue
     cap = 5000  # items waiting for the writer thread; beyond, the pipe fills instead
     n8 = 8 * n
