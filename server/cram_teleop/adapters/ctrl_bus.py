@@ -52,6 +52,24 @@ MAX_MESSAGE_BYTES = 64 * 1024
 MAX_ENVIRONMENT_MESSAGE_BYTES = 4 * 1024 * 1024
 """An environment message: a URDF of at most 1 MiB (the API's limit), JSON-escaped."""
 STOP_RESEND_S = 0.1  # a stop asked for while the controller was gone: re-sent this often
+TARGET_RESEND_S = 0.1
+"""A target that no status shows after this long is sent again (its put may have been dropped:
+targets go with `CongestionControl.DROP`, which a saturated machine's queue does drop)."""
+TARGET_RESEND_GIVE_UP_S = 1.0
+"""How long a target is sent again at most (a controller that will not take it: logged)."""
+POSE_MATCH_TOL = 1e-9  # the controller re-normalises the quaternion: allow a few ulps
+
+
+def same_pose(a: dict | None, b: dict, tol: float = POSE_MATCH_TOL) -> bool:
+    """Whether two `{"position", "wxyz"}` dicts are the same pose (within `tol`)."""
+    if not a:
+        return False
+    try:
+        pairs = [*zip(a["position"], b["position"], strict=True)]
+        pairs += [*zip(a["wxyz"], b["wxyz"], strict=True)]
+        return all(math.isclose(x, y, rel_tol=0.0, abs_tol=tol) for x, y in pairs)
+    except (KeyError, TypeError, ValueError):
+        return False
 
 
 def ctrl_keys(robot_id: str) -> dict[str, str]:
@@ -257,6 +275,14 @@ class ControllerClient:
     again (at most every `STOP_RESEND_S`), so a stop sent to a controller that dies, or while
     it is gone, reaches the one that comes back.
 
+    The newest target stays pending too, until a status shows the controller tracking it:
+    targets go with `CongestionControl.DROP` (a put never blocks the web process), and a
+    saturated machine's queue drops some, the newest included. While statuses come from an
+    enabled, unstopped controller that tracks another target, the pending one is sent again
+    every `TARGET_RESEND_S`, for at most `TARGET_RESEND_GIVE_UP_S`. A twist, a joint jog or a
+    stop supersedes it, and a status of a disabled or stopped controller drops it (the API
+    takes no target then; a stale one must not reach a controller enabled later).
+
     Args:
         session: open Zenoh session.
         robot_id: robot id.
@@ -288,6 +314,8 @@ class ControllerClient:
         self._status: dict | None = None
         self._status_at = -math.inf
         self._pending_stop: str | None = None  # source of a stop sent while it was gone
+        # the newest target no status has shown yet: (message, first sent at, last sent at)
+        self._pending_target: tuple[str, dict, float, float] | None = None
         self._stop_resent_at = -math.inf
         self._status_lock = threading.Lock()
         self._status_cond = threading.Condition(self._status_lock)
@@ -303,6 +331,7 @@ class ControllerClient:
             return
         d["controller_connected"] = True
         resend = None
+        resend_target: str | None = None
         with self._status_cond:
             self._status = d
             self._status_at = now = self._clock()
@@ -312,15 +341,34 @@ class ControllerClient:
                     self._pending_stop = None
                 elif now - self._stop_resent_at >= STOP_RESEND_S:
                     resend, self._stop_resent_at = self._pending_stop, now
+            if self._pending_target is not None:
+                resend_target = self._follow_target(d, now)
             self._status_cond.notify_all()
         if resend is not None:
             log.warning("the controller is back: sending again the stop asked by %s", resend)
             self.send_event("stop", resend, reason="stop asked while the controller was gone")
+        if resend_target is not None:
+            self._pubs["target"].put(resend_target)
         for listener in list(self._listeners):
             try:
                 listener(d)
             except Exception:
                 log.exception("status listener failed")
+
+    def _follow_target(self, d: dict, now: float) -> str | None:
+        """The pending target after status `d` (under the status lock): done when `d` tracks
+        it, dropped when the controller is disabled or stopped or after
+        `TARGET_RESEND_GIVE_UP_S`; the message to send again when `TARGET_RESEND_S` passed."""
+        message, pose, first, last = self._pending_target
+        if same_pose(d.get("target"), pose) or d.get("stop_latched") or not d.get("enabled"):
+            self._pending_target = None
+        elif now - first > TARGET_RESEND_GIVE_UP_S:
+            self._pending_target = None
+            log.warning("no status shows the target sent %.1f s ago: not sent again", now - first)
+        elif now - last >= TARGET_RESEND_S:
+            self._pending_target = (message, pose, first, now)
+            return message
+        return None
 
     def _follow_environment(self, d: dict) -> None:
         """The environment in force after status `d` (under the status lock): a sent one
@@ -388,13 +436,23 @@ class ControllerClient:
             return self._status if ok else None
 
     def send_target(self, pose: dict, source: str) -> None:
-        self._pubs["target"].put(_finite_json({**pose, "source": source}))
+        message = _finite_json({**pose, "source": source})
+        with self._status_lock:
+            now = self._clock()
+            self._pending_target = (message, pose, now, now)
+        self._pubs["target"].put(message)
 
     def send_twist(self, twist: dict, source: str) -> None:
+        self._supersede_target()
         self._pubs["twist"].put(_finite_json({**twist, "source": source}))
 
     def send_joint_jog(self, jog: dict, source: str) -> None:
+        self._supersede_target()
         self._pubs["joints"].put(_finite_json({**jog, "source": source}))
+
+    def _supersede_target(self) -> None:
+        with self._status_lock:
+            self._pending_target = None
 
     def send_event(self, kind: str, source: str, **extra) -> None:
         self._event_pub.put(_finite_json({"type": kind, "source": source, **extra}))
@@ -405,6 +463,7 @@ class ControllerClient:
         with self._status_lock:
             self._pending_stop = source
             self._stop_resent_at = self._clock()
+            self._pending_target = None
         self.send_event("stop", source)
 
     def enable(self, source: str) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import time
 from typing import Annotated
 
@@ -18,24 +17,12 @@ from cram_teleop.adapters.api.models import (
     parse_status,
     responses,
 )
+from cram_teleop.adapters.ctrl_bus import same_pose
 from cram_teleop.control.status import Activity, Condition
 
 MAX_WAIT_S = 30.0
-POSE_MATCH_TOL = 1e-9  # the controller re-normalises the quaternion: allow a few ulps
 
 router = APIRouter(tags=["motion"], responses=responses(401))
-
-
-def same_pose(a: dict | None, b: dict, tol: float = POSE_MATCH_TOL) -> bool:
-    """Whether two `{"position", "wxyz"}` dicts are the same pose (within `tol`)."""
-    if not a:
-        return False
-    try:
-        pairs = [*zip(a["position"], b["position"], strict=True)]
-        pairs += [*zip(a["wxyz"], b["wxyz"], strict=True)]
-        return all(math.isclose(x, y, rel_tol=0.0, abs_tol=tol) for x, y in pairs)
-    except (KeyError, TypeError, ValueError):
-        return False
 
 
 def _on_target(s: StatusOut, target: dict) -> bool:
