@@ -49,6 +49,8 @@ def wait_subscribed(client: ControllerClient, received: queue.Queue) -> None:
     while True:
         client._pubs["target"].put(json.dumps({"witness": -1}))
         try:
+            # 0.1 s: how often to probe (a put before the subscriber is known is lost), not
+            # a bound; GIVE_UP_S is the only one
             if received.get(timeout=0.1).get("witness") == -1:
                 return
         except queue.Empty:

@@ -101,6 +101,12 @@ def test_a_full_file_goes_on_in_the_next_at_a_tick_with_a_status(tmp_path):
     assert replay_recording(read_recording(first)).bit_exact
 
 
+GIVE_UP_S = 60.0
+"""How long a wait for an event (a flush, a process's exit) goes on before the test fails: a
+bound on a hang, not a window on timing; each of them takes well under a second on an idle
+machine, and an event that happens at all happens long before."""
+
+
 CONTROLLER = textwrap.dedent(
     """
     import sys, time
@@ -162,7 +168,7 @@ def test_a_killed_controller_leaves_a_complete_file(tmp_path):
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
     assert proc.returncode == -signal.SIGKILL
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + GIVE_UP_S
     while _alive(recorder_pid) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not _alive(recorder_pid), "the recorder process outlived its pipe"
@@ -193,7 +199,7 @@ def _ticks(ctrl, rec, first: int, count: int) -> int:
 
 
 def _wait_flushed(path, ticks: int) -> None:
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + GIVE_UP_S
     while time.monotonic() < deadline:
         try:
             if len(read_recording(path).ticks) >= ticks:
@@ -248,7 +254,7 @@ def test_a_stalled_recorder_process_makes_the_controller_drop_and_count(tmp_path
         assert rec.sent_ticks + len(rec._queue) + rec.dropped_ticks == k - 1
     finally:
         os.kill(rec.pid, signal.SIGCONT)
-    deadline = time.monotonic() + 60  # the buffer drains into the pipe as the ticks go on
+    deadline = time.monotonic() + GIVE_UP_S  # the buffer drains into the pipe as the ticks go on
     while (rec._out or rec._queue) and time.monotonic() < deadline:
         k = _ticks(ctrl, rec, k, 10)
         time.sleep(0.01)
