@@ -314,7 +314,7 @@ class ControllerClient:
         self._status: dict | None = None
         self._status_at = -math.inf
         self._pending_stop: str | None = None  # source of a stop sent while it was gone
-        # the newest target no status has shown yet: (message, first sent at, last sent at)
+        # the newest target no status has shown yet: (message, pose, first sent, last sent at)
         self._pending_target: tuple[str, dict, float, float] | None = None
         self._stop_resent_at = -math.inf
         self._status_lock = threading.Lock()
@@ -331,7 +331,6 @@ class ControllerClient:
             return
         d["controller_connected"] = True
         resend = None
-        resend_target: str | None = None
         with self._status_cond:
             self._status = d
             self._status_at = now = self._clock()
@@ -341,24 +340,23 @@ class ControllerClient:
                     self._pending_stop = None
                 elif now - self._stop_resent_at >= STOP_RESEND_S:
                     resend, self._stop_resent_at = self._pending_stop, now
-            if self._pending_target is not None:
-                resend_target = self._follow_target(d, now)
+            if self._pending_target is not None and self._follow_target(d, now):
+                # under the lock, as send_target's put: a newer target is never overtaken
+                self._pubs["target"].put(self._pending_target[0])
             self._status_cond.notify_all()
         if resend is not None:
             log.warning("the controller is back: sending again the stop asked by %s", resend)
             self.send_event("stop", resend, reason="stop asked while the controller was gone")
-        if resend_target is not None:
-            self._pubs["target"].put(resend_target)
         for listener in list(self._listeners):
             try:
                 listener(d)
             except Exception:
                 log.exception("status listener failed")
 
-    def _follow_target(self, d: dict, now: float) -> str | None:
+    def _follow_target(self, d: dict, now: float) -> bool:
         """The pending target after status `d` (under the status lock): done when `d` tracks
         it, dropped when the controller is disabled or stopped or after
-        `TARGET_RESEND_GIVE_UP_S`; the message to send again when `TARGET_RESEND_S` passed."""
+        `TARGET_RESEND_GIVE_UP_S`; True when it is due to be sent again (`TARGET_RESEND_S`)."""
         message, pose, first, last = self._pending_target
         if same_pose(d.get("target"), pose) or d.get("stop_latched") or not d.get("enabled"):
             self._pending_target = None
@@ -367,8 +365,8 @@ class ControllerClient:
             log.warning("no status shows the target sent %.1f s ago: not sent again", now - first)
         elif now - last >= TARGET_RESEND_S:
             self._pending_target = (message, pose, first, now)
-            return message
-        return None
+            return True
+        return False
 
     def _follow_environment(self, d: dict) -> None:
         """The environment in force after status `d` (under the status lock): a sent one
@@ -437,10 +435,10 @@ class ControllerClient:
 
     def send_target(self, pose: dict, source: str) -> None:
         message = _finite_json({**pose, "source": source})
-        with self._status_lock:
+        with self._status_lock:  # the put too: a resend of an older one never follows it
             now = self._clock()
             self._pending_target = (message, pose, now, now)
-        self._pubs["target"].put(message)
+            self._pubs["target"].put(message)
 
     def send_twist(self, twist: dict, source: str) -> None:
         self._supersede_target()
