@@ -787,6 +787,7 @@ def test_console_page_is_served_without_token_with_a_strict_csp(api):
     csp = r.headers["content-security-policy"]
     assert "default-src 'self'" in csp and "frame-src 'self' http://127.0.0.1:18080" in csp
     assert r.headers["referrer-policy"] == "no-referrer"
+    assert r.headers["origin-agent-cluster"] == "?1"  # its own renderer, apart from the scene
     assert api.get("/assets/console.js").status_code == 200
 
 

@@ -1,9 +1,13 @@
 """The operator console with its embedded 3D scene, in headless Chromium (software WebGL).
 
-The scene renders in the same page (and the same renderer thread) as the console: these
-tests check that jogging does not depend on that render loop, that a click into the 3D view
-does not silently end keyboard jogging, and that the header's STOP never moves. The effect
-of a jog is read through `GET /api/v1/state` with the test's own client.
+The scene is served from the same host as the console (another port: the same site). Its
+software-rendered frames take 0.5 to 1.3 s each on a 2-core machine; in the console's
+renderer process they blocked the console's one main thread, and the worker holding a jog
+dropped it ("page silent"). The console's `Origin-Agent-Cluster: ?1` gives it a process of
+its own: these tests check that the scene runs out of that process, that jogging does not
+depend on the scene's render loop, that a click into the 3D view does not silently end
+keyboard jogging, and that the header's STOP never moves. The effect of a jog is read
+through `GET /api/v1/state` with the test's own client.
 """
 
 from __future__ import annotations
@@ -34,8 +38,11 @@ VIEWPORT = {"width": 1100, "height": 650}
 
 @pytest.fixture(scope="module")
 def scene_server():
-    """`serve --with-drive-sim` with the viser scene (its own: the shared one is headless)."""
-    with CramServer(headless=False) as server:
+    """`serve --with-drive-sim` with the viser scene (its own: the shared one is headless),
+    with SCHED_FIFO as deployed: at normal priority beside a software-rendering Chromium
+    (about 0.8 of the 2 cores) the 500 Hz loop fell to 350-440 Hz, and a jog, one nominal
+    period per tick, ran 25-40 % short of its speed in wall-clock time."""
+    with CramServer(headless=False, realtime=True) as server:
         yield server
 
 
@@ -159,6 +166,19 @@ class HoldLog:
             f"largest status gap {gaps.max():.3f} s, median tip speed while jogging "
             f"{1e3 * float(np.median(speeds)) if speeds else 0.0:.1f} mm/s, loop {self.loop}"
         )
+
+
+def test_the_scene_renders_out_of_the_console_process(console, browser, scene_server):
+    """Chromium lists a frame rendered in another process than its page as a target of type
+    "iframe" of its own; a frame in its page's process is no target."""
+    viser_url = scene_server.client.info()["viser_url"]
+    cdp = browser.new_browser_cdp_session()
+    try:
+        targets = cdp.send("Target.getTargets")["targetInfos"]
+    finally:
+        cdp.detach()
+    frames = [t["url"] for t in targets if t["type"] == "iframe"]
+    assert any(url.startswith(viser_url.rstrip("/")) for url in frames), (viser_url, targets)
 
 
 def test_holding_a_key_for_3_s_moves_150_mm_with_the_scene_rendering(page, scene_server):

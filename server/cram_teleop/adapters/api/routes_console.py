@@ -4,6 +4,13 @@ The page itself reads the token from its URL (`/?token=...`) and sends it with e
 It is served with a Content-Security-Policy that allows only this origin (and the viser
 scene in the iframe) and with `Referrer-Policy: no-referrer`, so the token in the URL does
 not leak to other sites.
+
+It is also served with `Origin-Agent-Cluster: ?1`. The scene comes from the same host on
+another port: the same *site*, which Chromium would render in the console's own renderer
+process, on its one main thread. A software-rendered (or slow) scene frame then blocks the
+console's key handlers for over a second, and the worker that holds a jog drops it (a page
+silent that long is hung). Keyed by origin, the console gets a process of its own and the
+scene's frames no longer stop its keys (`tests/app/test_console_scene_browser.py`).
 """
 
 from __future__ import annotations
@@ -43,6 +50,8 @@ def mount_console(app: FastAPI, web_assets: Path, viser_url: str | None) -> None
         "Referrer-Policy": "no-referrer",
         "X-Content-Type-Options": "nosniff",
         "Cache-Control": "no-store",
+        # own process for the console's origin, apart from the scene's (see the module doc)
+        "Origin-Agent-Cluster": "?1",
     }
     router = APIRouter(include_in_schema=False)
 
