@@ -324,6 +324,46 @@ def test_build_config_file(tmp_path):
     assert busmod._file_enables_multicast(on)
 
 
+def test_a_session_connects_within_a_second_of_a_late_listener(tmp_path):
+    """`connect/retry` is `CONNECT_RETRY` (0.1 s doubling to at most 1 s): a session opened
+    before its peer listens connects within about a second of the listener. Beside it, one
+    with Zenoh's own schedule from a config file (kept: a file's `connect/retry` wins), whose
+    attempts 1 s, then 2 s apart, from the open, miss a listener that opens 1.2 s after it
+    until 3 s after it."""
+    endpoint = free_endpoint()
+    zenoh_default = tmp_path / "zenoh_retry.json5"
+    zenoh_default.write_text(
+        "{ connect: { retry: { period_init_ms: 1000, period_max_ms: 4000, "
+        "period_increase_factor: 2 } } }\n"
+    )
+    assert json.loads(build_config("peer", [], [endpoint]).get_json("connect/retry")) == (
+        busmod.CONNECT_RETRY
+    )
+    kept = json.loads(build_config("peer", [], [endpoint], zenoh_default).get_json("connect/retry"))
+    assert kept["period_init_ms"] == 1000 and kept["period_max_ms"] == 4000
+    t_default = time.monotonic()
+    default = open_session("peer", [], [endpoint], zenoh_default)
+    ours = open_session("peer", [], [endpoint])
+    connected: dict[str, float] = {}
+    try:
+        time.sleep(max(0.0, t_default + 1.2 - time.monotonic()))
+        with open_session("peer", [endpoint], []):
+            t_listen = time.monotonic()
+            while len(connected) < 2 and time.monotonic() - t_listen < 10.0:
+                for name, session in (("ours", ours), ("default", default)):
+                    if name not in connected and list(session.info.peers_zid()):
+                        connected[name] = time.monotonic()
+                time.sleep(0.01)
+    finally:
+        ours.close()
+        default.close()
+    assert connected["ours"] - t_listen <= CONNECT_RETRY_MAX_S + 0.5, (connected, t_listen)
+    assert connected["default"] - t_default >= 3.0 - 0.05, (connected, t_default)
+
+
+CONNECT_RETRY_MAX_S = busmod.CONNECT_RETRY["period_max_ms"] / 1e3
+
+
 @pytest.mark.parametrize(
     "kwargs",
     [

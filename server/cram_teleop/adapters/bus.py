@@ -35,6 +35,7 @@ from cram_teleop.adapters import wire
 from cram_teleop.errors import CramError, InvalidInput
 
 __all__ = [
+    "CONNECT_RETRY",
     "BusError",
     "JointBus",
     "Keys",
@@ -97,6 +98,14 @@ def _check_role(role: str) -> Role:
 
 # --- configuration -------------------------------------------------------------------------
 
+CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
+"""How a session retries an endpoint on `connect` that does not answer yet (`connect/retry`,
+unless a config file sets it). Zenoh's default starts at 1 s and doubles up to 4 s: a drive
+or web process that opened before the controller listened waited up to 4 s after it did (3 s
+of each start of `serve`, and as long to come back after a controller restart). From 0.1 s up
+to 1 s, it connects within about a second of the listener; a refused connect on a LAN costs a
+SYN and its reset."""
+
 _COMMENTS = re.compile(r"//[^\n]*|/\*.*?\*/", re.DOTALL)
 _MULTICAST_ON = re.compile(r"multicast['\"]?\s*:\s*\{[^{}]*?enabled['\"]?\s*:\s*true", re.DOTALL)
 
@@ -126,7 +135,8 @@ def build_config(
       text has `multicast: { ... enabled: true ...}`), so processes only meet through the
       endpoints given;
     - `transport/link/tx/lease` [ms] when `lease_ms` is given: the peers detect this
-      session's death (and drop its liveliness tokens) within about that time.
+      session's death (and drop its liveliness tokens) within about that time;
+    - `connect/retry` to `CONNECT_RETRY` unless the file sets it.
 
     Args:
         mode: "peer" or "client".
@@ -161,6 +171,8 @@ def build_config(
             if int(lease_ms) <= 0:
                 raise BusError(f"zenoh lease must be > 0 ms, got {lease_ms}")
             config.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+        if json.loads(config.get_json("connect/retry")) is None:
+            config.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     except zenoh.ZError as exc:
         raise BusError(f"invalid zenoh configuration: {exc}") from exc
     return config
