@@ -6,6 +6,12 @@ first holds the control lease. Everything is checked through the controller's st
 
 One browser process and one page serve the first three tests (a page load costs seconds of
 software WebGL); the lease test opens a second page in its own context.
+
+The pages load the scene with viser's own `fixedDpr=0.5` (`PAGE_QUERY`): a quarter of the
+pixels to shade in software, where two browsers shared the machine's 2 cores with the
+controller and the drive (the lease test took 125 s on a slow CI machine). What is checked
+(clicks, drags, the canvas changing, the ellipsoid's share of the view) does not depend on
+the resolution: screen points are CSS pixels, canvas reads are compared as fractions.
 """
 
 from __future__ import annotations
@@ -34,6 +40,8 @@ from cram_teleop.testing import CHROMIUM, free_port, launch_chromium
 pytestmark = pytest.mark.browser
 
 VIEWPORT = {"width": 1000, "height": 560}
+PAGE_QUERY = "?fixedDpr=0.5"
+"""viser's fixed device-pixel ratio for the test pages (see the module doc)."""
 PAGE_TIMEOUT_S = 30.0
 
 
@@ -84,7 +92,7 @@ def open_page(browser, scene: SceneServer):
     page = context.new_page()
     for attempt in (1, 2):
         before = set(scene.client_ids())
-        page.goto(scene.url, timeout=PAGE_TIMEOUT_S * 1000)
+        page.goto(f"{scene.url}/{PAGE_QUERY}", timeout=PAGE_TIMEOUT_S * 1000)
         try:
             page.locator("canvas[data-engine]").wait_for(
                 state="visible", timeout=PAGE_TIMEOUT_S * 1000
