@@ -124,22 +124,24 @@ def run(args: argparse.Namespace) -> int:
 
 def serve(settings: ServeSettings, token: str, ready: threading.Event | None = None) -> int:
     """Run everything until interrupted. `ready` is set once the API accepts requests."""
-    import uvicorn
-
-    from cram_teleop.adapters.api import create_app
-    from cram_teleop.adapters.api.http_server import uvicorn_config
-    from cram_teleop.adapters.bus import open_session
-    from cram_teleop.adapters.ctrl_bus import ControllerClient
-    from cram_teleop.control.lease import ControlLease
-    from cram_teleop.core.environment import LoadedEnvironment, load_environment
-    from cram_teleop.core.robot import load_robot
+    from cram_teleop.core.robot import load_robot  # its imports are the settings' own
 
     robot = load_robot(settings.urdf, settings.ee_frame) if settings.urdf else load_robot()
+    # the children first: their imports (about 4 s each) overlap this process's own (1 s)
     children = start_children(settings)
     scene = None
     session = None
     client = None
     try:
+        import uvicorn
+
+        from cram_teleop.adapters.api import create_app
+        from cram_teleop.adapters.api.http_server import uvicorn_config
+        from cram_teleop.adapters.bus import open_session
+        from cram_teleop.adapters.ctrl_bus import ControllerClient
+        from cram_teleop.control.lease import ControlLease
+        from cram_teleop.core.environment import LoadedEnvironment, load_environment
+
         listen, connect = web_endpoints(settings)
         session = open_session(settings.zenoh_mode, listen, connect, settings.zenoh_config)
         client = ControllerClient(session, settings.robot_id)
