@@ -118,9 +118,10 @@ class CramServer:
         headless: no viser scene (`--headless`); False serves the scene on a free port
             (its URL is in `GET /api/v1/info`).
         realtime: let the controller and the drive ask for SCHED_FIFO, as deployed. Off by
-            default: a test server lives through many tests, and two real-time 500 Hz
-            processes idling beside a software-rendering Chromium on a 2-core machine starved
-            the browser's page for over a second (a held key's jog was then dropped).
+            default: a test server lives through many tests, and its two real-time 500 Hz
+            processes take about half of each of the 2 cores from everything else. The
+            console-and-scene browser tests turn it on: at normal priority beside Chromium's
+            software rendering the loop fell to 350-440 Hz (a held jog then ran short).
 
     Attributes:
         url: `http://127.0.0.1:<port>`.
