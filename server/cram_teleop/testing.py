@@ -119,7 +119,8 @@ class CramServer:
             (its URL is in `GET /api/v1/info`).
         realtime: let the controller and the drive ask for SCHED_FIFO, as deployed. Off by
             default: a test server lives through many tests, and its two real-time 500 Hz
-            processes take about half of each of the 2 cores from everything else. The
+            processes took about one of the 2 cores between them while jogging (62 % and
+            50 % of a core), ahead of everything else. The
             console-and-scene browser tests turn it on: at normal priority beside Chromium's
             software rendering the loop fell to 350-440 Hz (a held jog then ran short).
 
