@@ -120,9 +120,9 @@ class CramServer:
         realtime: let the controller and the drive ask for SCHED_FIFO, as deployed. Off by
             default: a test server lives through many tests, and its two real-time 500 Hz
             processes took about one of the 2 cores between them while jogging (62 % and
-            50 % of a core), ahead of everything else. The
-            console-and-scene browser tests turn it on: at normal priority beside Chromium's
-            software rendering the loop fell to 350-440 Hz (a held jog then ran short).
+            50 % of a core), ahead of everything else. The console-and-scene browser tests
+            turn it on: at normal priority beside Chromium's software rendering the loop
+            fell to 350-440 Hz (a held jog then ran short).
 
     Attributes:
         url: `http://127.0.0.1:<port>`.

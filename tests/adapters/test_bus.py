@@ -324,6 +324,9 @@ def test_build_config_file(tmp_path):
     assert busmod._file_enables_multicast(on)
 
 
+CONNECT_RETRY_MAX_S = busmod.CONNECT_RETRY["period_max_ms"] / 1e3
+
+
 def test_a_session_connects_within_a_second_of_a_late_listener(tmp_path):
     """`connect/retry` is `CONNECT_RETRY` (0.1 s doubling to at most 1 s): a session opened
     before its peer listens connects within about a second of the listener. Beside it, one
@@ -357,11 +360,14 @@ def test_a_session_connects_within_a_second_of_a_late_listener(tmp_path):
     finally:
         ours.close()
         default.close()
+    # ours: an attempt at most CONNECT_RETRY_MAX_S after the listener is up; the 0.5 s on
+    # top is a handshake on loopback and this loop's 10 ms poll on a loaded machine (an
+    # allowance, not a derived bound; Zenoh's schedule needs 1.8 s here, so it cannot pass)
     assert connected["ours"] - t_listen <= CONNECT_RETRY_MAX_S + 0.5, (connected, t_listen)
+    # Zenoh's: attempts at >= 0, 1 and 3 s after t_default (taken before its open), the first
+    # two before the listener: none sooner than 3 s; the 50 ms below it only absorbs timer
+    # rounding (seen: 3.007-3.011 s), load can only make the attempt later
     assert connected["default"] - t_default >= 3.0 - 0.05, (connected, t_default)
-
-
-CONNECT_RETRY_MAX_S = busmod.CONNECT_RETRY["period_max_ms"] / 1e3
 
 
 @pytest.mark.parametrize(
